@@ -1,0 +1,1 @@
+"""Memory: Kalman-filter target memory that keeps identity through occlusion (never imports sim)."""

@@ -1,0 +1,1 @@
+"""Perception: multi-view detection, re-identification and instruction grounding (never imports sim)."""

@@ -1,0 +1,1 @@
+"""Planning: waypoint proposers, the MPC safety filter and the controller (never imports sim)."""
