@@ -36,6 +36,12 @@ MAX_ACCEL: tuple[float, float, float] = (4.0, 4.0, 8.0)
 ROBOT_RADIUS: float = 0.3
 """Radius (m) of the disc that bounds a robot dog's footprint."""
 
+SEG_BACKGROUND: int = 0
+SEG_PERSON_BASE: int = 1000
+SEG_ROBOT_BASE: int = 2000
+"""Segmentation values: 0 for the scene, ``1000 + i`` for person ``i`` and ``2000 + j`` for robot ``j``.
+Person indices are shuffled per episode, so a mask never reveals which person is the target."""
+
 
 @dataclass(frozen=True)
 class CameraInfo:
@@ -95,6 +101,41 @@ class Observation:
     instruction: str
     step: int = 0
     segmentation: Mapping[str, np.ndarray] | None = None
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], step: int = 0) -> "Observation":
+        """Build from the env's observation dict.
+
+        Keys: ``rgb`` (4, H, W, 3) uint8 in ``VIEWS`` order (or absent/empty in state-only mode),
+        ``lidar`` (N,), ``lidar_angles`` (N,), ``lidar_max_range`` (1,), ``odometry`` (3,),
+        ``intrinsics`` (4, 3, 3), ``extrinsics`` (4, 4, 4), ``image_size`` (2,) ``(width, height)``,
+        ``instruction`` str, and optionally ``segmentation`` (4, H, W) int32.
+        """
+        missing = [key for key in ("lidar", "lidar_angles", "odometry", "intrinsics", "extrinsics", "instruction")
+                   if key not in data]
+        if missing:
+            raise KeyError(f"observation dict lacks {', '.join(missing)}")
+        width, height = (int(v) for v in np.asarray(data["image_size"]).ravel()[:2])
+        cameras = {
+            view: CameraInfo(view, width, height, np.asarray(data["intrinsics"][i], dtype=float),
+                             np.asarray(data["extrinsics"][i], dtype=float))
+            for i, view in enumerate(VIEWS)
+        }
+        rgb = data.get("rgb")
+        images = {} if rgb is None or len(rgb) == 0 else {view: rgb[i] for i, view in enumerate(VIEWS)}
+        seg = data.get("segmentation")
+        segmentation = None if seg is None else {view: seg[i] for i, view in enumerate(VIEWS)}
+        return cls(
+            images=images,
+            lidar=np.asarray(data["lidar"], dtype=float),
+            lidar_angles=np.asarray(data["lidar_angles"], dtype=float),
+            lidar_max_range=float(np.asarray(data["lidar_max_range"]).ravel()[0]),
+            odometry=np.asarray(data["odometry"], dtype=float),
+            cameras=cameras,
+            instruction=str(data["instruction"]),
+            step=step,
+            segmentation=segmentation,
+        )
 
 
 @dataclass(frozen=True)
