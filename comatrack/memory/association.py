@@ -1,0 +1,66 @@
+"""Gating and assignment: Mahalanobis distances, appearance distances, a combined cost and
+``scipy.optimize.linear_sum_assignment``."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from comatrack.memory.track import Track
+
+INFEASIBLE: float = 1e6
+"""Cost of a pair outside a gate."""
+
+
+def mahalanobis_sq(tracks: Sequence[Track], z: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Squared Mahalanobis distances (T, N) between track predictions and floor points z (N, 2) with
+    covariances R (N, 2, 2): d^2 = y' (H P H' + R)^-1 y, y = z - H x."""
+    if not tracks or len(z) == 0:
+        return np.zeros((len(tracks), len(z)))
+    xs = np.array([t.kf.x[:2, 0] for t in tracks])
+    Ps = np.array([t.kf.P[:2, :2] for t in tracks])
+    y = z[None, :, :] - xs[:, None, :]
+    S = Ps[:, None] + R[None]
+    a, b, c, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 0], S[..., 1, 1]
+    det = a * d - b * c
+    y0, y1 = y[..., 0], y[..., 1]
+    return (d * y0 * y0 - (b + c) * y0 * y1 + a * y1 * y1) / det
+
+
+def appearance_distance(tracks: Sequence[Track], embeddings: np.ndarray | None,
+                        has_embedding: np.ndarray) -> np.ndarray:
+    """Cosine distances (T, N) 1 - max_k <g_k, e_j> between track galleries and detection embeddings
+    (N, D); NaN where either side has no appearance."""
+    out = np.full((len(tracks), len(has_embedding)), np.nan)
+    if embeddings is None or not has_embedding.any():
+        return out
+    cols = np.flatnonzero(has_embedding)
+    E = embeddings[cols]
+    for i, track in enumerate(tracks):
+        gallery = track.gallery
+        if gallery.shape[0] and gallery.shape[1] == E.shape[1]:
+            out[i, cols] = 1.0 - (gallery @ E.T).max(axis=0)
+    return out
+
+
+def combined_cost(d2: np.ndarray, app: np.ndarray, gate_chi2: float, appearance_gate: float,
+                  appearance_weight: float) -> np.ndarray:
+    """Cost (T, N) = (1 - lambda) d^2 / gate + lambda d_app / appearance_gate inside both gates, motion only
+    where appearance is unknown, ``INFEASIBLE`` outside a gate."""
+    motion = d2 / gate_chi2
+    known = ~np.isnan(app)
+    cost = motion.copy()
+    cost[known] = (1.0 - appearance_weight) * motion[known] + appearance_weight * app[known] / appearance_gate
+    outside = (d2 > gate_chi2) | (known & (app > appearance_gate))
+    cost[outside] = INFEASIBLE
+    return cost
+
+
+def assign(cost: np.ndarray) -> list[tuple[int, int]]:
+    """Minimum-cost pairs (row, column) with feasible cost."""
+    if cost.size == 0:
+        return []
+    rows, cols = linear_sum_assignment(cost)
+    return [(int(r), int(c)) for r, c in zip(rows, cols) if cost[r, c] < INFEASIBLE]

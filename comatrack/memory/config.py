@@ -1,0 +1,131 @@
+"""Frozen configuration dataclasses of the memory stage; invalid values raise ``ValueError`` naming the field."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+from comatrack.contract import CONTROL_DT
+
+SELECTIONS: tuple[str, ...] = ("auto", "grounding", "first_in_view")
+"""How the target is locked: ``grounding`` (described instruction: highest grounder score), ``first_in_view``
+(generic "first person in your line of sight": the person nearest the front camera axis), ``auto`` (grounding
+as soon as the grounder's scores of one step differ, else first-in-view)."""
+
+
+def _positive(cfg: object, *names: str) -> None:
+    for name in names:
+        if not getattr(cfg, name) > 0:
+            raise ValueError(f"{name} must be > 0, got {getattr(cfg, name)!r}")
+
+
+def _non_negative(cfg: object, *names: str) -> None:
+    for name in names:
+        if not getattr(cfg, name) >= 0:
+            raise ValueError(f"{name} must be >= 0, got {getattr(cfg, name)!r}")
+
+
+def _unit(cfg: object, *names: str, open_low: bool = False) -> None:
+    for name in names:
+        value = getattr(cfg, name)
+        if not ((0 < value <= 1) if open_low else (0 <= value <= 1)):
+            raise ValueError(f"{name} must be in {'(0' if open_low else '[0'}, 1], got {value!r}")
+
+
+def _integers(cfg: object, *names: str, minimum: int = 1) -> None:
+    for name in names:
+        value = getattr(cfg, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+            raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class KalmanMemoryConfig:
+    """Parameters of the ``kalman`` memory. Steps are control steps of ``dt`` seconds."""
+
+    dt: float = CONTROL_DT
+    """Time between updates (s)."""
+    process_noise: float = 0.5
+    """Spectral density q of the white-noise acceleration of the constant-velocity model (m^2/s^3);
+    Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]] per axis."""
+    measurement_std: float = 0.15
+    """Floor-position noise (m, 1 sigma) used when a detection carries no ``floor_cov``."""
+    min_measurement_std: float = 0.03
+    """Noise floor (m) added in quadrature to every detection's covariance, so R is never singular."""
+    initial_velocity_std: float = 1.0
+    """Velocity uncertainty (m/s, 1 sigma) of a newborn track."""
+    coast_velocity_decay: float = 0.97
+    """Factor applied to the velocity per step while a track coasts (people slow down and stop)."""
+    gate_chi2: float = 9.21
+    """Mahalanobis gate on d^2 = y' S^-1 y (chi-square, 2 dof; 9.21 = 99 %)."""
+    appearance_weight: float = 0.5
+    """Weight lambda of appearance in the cost (1 - lambda) d^2/gate + lambda d_app/appearance_gate."""
+    appearance_gate: float = 0.35
+    """Largest cosine distance 1 - max_k <g_k, e> to a track's gallery that may match."""
+    gallery_size: int = 30
+    """Embeddings kept per track for re-identification."""
+    reid_speed: float = 1.5
+    """Top walking speed (m/s) bounding where a coasting track can reappear for appearance re-id."""
+    reid_appearance_gate: float = 0.15
+    """Cosine distance under which an out-of-gate detection re-identifies a coasting track (described
+    instructions only: clones make appearance meaningless)."""
+    n_init: int = 3
+    """Consecutive hits that confirm a tentative track."""
+    max_age: int = 30
+    """Coasting steps after which a track is deleted."""
+    target_max_age: int = 80
+    """Coasting steps after which the locked target's track is deleted and the lock released."""
+    merge_distance: float = 0.35
+    """Detections of one label in different views closer than this (m) are fused (overlapping cameras)."""
+    window: int = 10
+    """Number k of past target beliefs returned in ``MemoryOutput.window``."""
+    selection: str = "auto"
+    """Target-lock rule, one of ``SELECTIONS``; ``reset(selection=...)`` overrides it per episode."""
+    grounding_tie_tol: float = 1e-3
+    """Grounder scores of one step that spread less than this are a tie (generic instruction)."""
+    grounding_margin: float = 0.1
+    """Score difference that counts as clear grounding evidence (scales confidence and switching)."""
+    grounding_rate: float = 0.2
+    """EMA rate of each track's grounding score."""
+    confidence_rate: float = 0.15
+    """EMA rate with which identity confidence follows the per-step evidence."""
+    coast_confidence_decay: float = 0.98
+    """Factor on identity confidence per step the target is unseen."""
+    ambiguity_penalty: float = 0.15
+    """Largest per-step loss of confidence when a look-alike lies inside the target's gate."""
+    reacquire_threshold: float = 0.35
+    """Identity confidence under which the lock may be re-acquired."""
+
+    def __post_init__(self) -> None:
+        _positive(self, "dt", "process_noise", "measurement_std", "initial_velocity_std", "gate_chi2",
+                  "appearance_gate", "reid_speed", "grounding_margin")
+        _non_negative(self, "min_measurement_std", "merge_distance", "grounding_tie_tol", "reid_appearance_gate")
+        _unit(self, "appearance_weight", "ambiguity_penalty", "reacquire_threshold")
+        _unit(self, "coast_velocity_decay", "grounding_rate", "confidence_rate", "coast_confidence_decay",
+              open_low=True)
+        _integers(self, "gallery_size", "n_init", "max_age", "target_max_age", "window")
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}, got {self.selection!r}")
+
+
+@dataclass(frozen=True)
+class NoneMemoryConfig:
+    """Parameters of the ``none`` baseline (no persistence: the best-scoring detection of each step)."""
+
+    measurement_std: float = 0.15
+    """Floor-position noise (m) reported when a detection carries no ``floor_cov``."""
+    velocity_std: float = 2.0
+    """Velocity uncertainty (m/s) reported in the belief covariance (velocity is unknown, reported 0)."""
+    grounding_tie_tol: float = 1e-3
+    """Scores closer than this to the best are a tie, broken by the smallest bearing (first in view)."""
+    window: int = 10
+    """Number k of past beliefs returned in ``MemoryOutput.window``."""
+
+    def __post_init__(self) -> None:
+        _positive(self, "measurement_std", "velocity_std")
+        _non_negative(self, "grounding_tie_tol")
+        _integers(self, "window")
+
+
+def config_fields(cls: type) -> tuple[str, ...]:
+    """Names of a config dataclass's fields (for CLIs and docs)."""
+    return tuple(f.name for f in fields(cls))

@@ -1,0 +1,170 @@
+"""Identity metrics of a memory on episodes whose detections carry their ground-truth identity.
+
+An :class:`Episode` holds per-step detections with ``Detection.extra["gt_id"]``, grounder scores, odometry,
+the true target's id and (optionally) its true floor position in the robot frame. :func:`run_memory` plays
+an episode through a memory; :func:`evaluate` scores the outputs:
+
+* ``correct_fraction``: steps whose selected track is the true target / all steps (no belief counts wrong);
+  the selected identity is the ``gt_id`` of the detection the belief was matched to (found by ``view`` and
+  ``box``), carried over by track id while the track coasts;
+* ``id_switches``: changes of the selected ground-truth identity between steps where it is known;
+* ``position_error``: mean |belief position - true position| (m) over steps with both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Hashable, Iterable, Sequence
+
+import numpy as np
+
+from comatrack.contract import Detection, MemoryOutput, TargetBelief, TargetMemory
+
+
+@dataclass(frozen=True)
+class Episode:
+    """Inputs of one episode. ``detections[t]`` the step's detections (each with ``extra["gt_id"]``),
+    ``grounding[t]`` (N_t,) scores, ``odometry`` (T, 3), ``target_xy`` (T, 2) true target floor point in the
+    robot frame (NaN where unknown; ``None``: taken from the target's detection where detected)."""
+
+    detections: Sequence[Sequence[Detection]]
+    grounding: Sequence[np.ndarray]
+    odometry: np.ndarray
+    target_id: Hashable
+    target_xy: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.detections)
+
+
+@dataclass(frozen=True)
+class EpisodeMetrics:
+    """Scores of one episode; ``selected`` (T,) is the selected ground-truth id per step (None unknown)."""
+
+    steps: int
+    correct_fraction: float
+    correct_fraction_visible: float
+    """Same, over the steps where the target is among the detections."""
+    id_switches: int
+    position_error: float
+    """Mean error (m); NaN when no step had both a belief and a truth."""
+    lock_fraction: float
+    """Steps with a target belief / all steps."""
+    selected: tuple[Any, ...]
+
+
+@dataclass(frozen=True)
+class Summary:
+    """Means over episodes (``id_switches`` per episode; position error over episodes that have one)."""
+
+    episodes: int
+    correct_fraction: float
+    correct_fraction_visible: float
+    id_switches: float
+    position_error: float
+    lock_fraction: float
+
+    def row(self, name: str) -> str:
+        return (f"{name:<10} episodes={self.episodes:4d}  correct={self.correct_fraction:6.1%}  "
+                f"correct(visible)={self.correct_fraction_visible:6.1%}  switches/ep={self.id_switches:5.2f}  "
+                f"pos_err={self.position_error:5.2f} m  locked={self.lock_fraction:6.1%}")
+
+
+def run_memory(memory: TargetMemory, episode: Episode, **reset_kwargs: Any) -> list[MemoryOutput]:
+    """Reset ``memory`` (with ``reset_kwargs``, e.g. ``selection="first_in_view"``) and play ``episode``."""
+    if reset_kwargs:
+        memory.reset(**reset_kwargs)  # type: ignore[call-arg]
+    else:
+        memory.reset()
+    return [memory.update(list(d), np.asarray(g, dtype=float), np.asarray(o, dtype=float))
+            for d, g, o in zip(episode.detections, episode.grounding, episode.odometry)]
+
+
+def matched_detection(belief: TargetBelief, detections: Sequence[Detection]) -> Detection | None:
+    """The detection a visible belief was built from: same view and box, else the nearest floor point
+    within 0.5 m."""
+    if not belief.visible:
+        return None
+    if belief.box is not None:
+        for d in detections:
+            if d.view == belief.view and np.array_equal(d.box, belief.box):
+                return d
+    best, best_dist = None, 0.5
+    for d in detections:
+        if d.floor_xy is not None:
+            dist = float(np.linalg.norm(np.asarray(d.floor_xy) - belief.position))
+            if dist < best_dist:
+                best, best_dist = d, dist
+    return best
+
+
+def evaluate(episode: Episode, outputs: Sequence[MemoryOutput]) -> EpisodeMetrics:
+    """Score a memory's ``outputs`` (one per step) on ``episode``."""
+    if len(outputs) != len(episode):
+        raise ValueError(f"outputs has {len(outputs)} steps, episode {len(episode)}")
+    track_gt: dict[int, Any] = {}
+    selected: list[Any] = []
+    errors: list[float] = []
+    visible_steps = visible_correct = locked = 0
+    for t, (out, dets) in enumerate(zip(outputs, episode.detections)):
+        gt_here = [d for d in dets if d.extra.get("gt_id") == episode.target_id]
+        belief = out.target
+        ident = None
+        if belief is not None:
+            locked += 1
+            det = matched_detection(belief, dets)
+            if det is not None:
+                ident = det.extra.get("gt_id")
+                if belief.track_id >= 0:
+                    track_gt[belief.track_id] = ident
+            elif belief.track_id >= 0:
+                ident = track_gt.get(belief.track_id)
+            truth = None
+            if episode.target_xy is not None:
+                truth = np.asarray(episode.target_xy[t], dtype=float)
+            elif gt_here and gt_here[0].floor_xy is not None:
+                truth = np.asarray(gt_here[0].floor_xy, dtype=float)
+            if truth is not None and np.all(np.isfinite(truth)):
+                errors.append(float(np.linalg.norm(belief.position - truth)))
+        selected.append(ident)
+        if gt_here:
+            visible_steps += 1
+            visible_correct += int(ident == episode.target_id)
+    known = [s for s in selected if s is not None]
+    switches = sum(1 for a, b in zip(known, known[1:]) if a != b)
+    steps = len(episode)
+    correct = sum(1 for s in selected if s == episode.target_id)
+    return EpisodeMetrics(
+        steps=steps,
+        correct_fraction=correct / steps if steps else float("nan"),
+        correct_fraction_visible=visible_correct / visible_steps if visible_steps else float("nan"),
+        id_switches=switches,
+        position_error=float(np.mean(errors)) if errors else float("nan"),
+        lock_fraction=locked / steps if steps else float("nan"),
+        selected=tuple(selected),
+    )
+
+
+def summarize(metrics: Iterable[EpisodeMetrics]) -> Summary:
+    """Average episode metrics (NaNs ignored)."""
+    ms = list(metrics)
+
+    def mean(values: list[float]) -> float:
+        arr = np.asarray(values, dtype=float)
+        return float(np.nanmean(arr)) if np.isfinite(arr).any() else float("nan")
+
+    return Summary(
+        episodes=len(ms),
+        correct_fraction=mean([m.correct_fraction for m in ms]),
+        correct_fraction_visible=mean([m.correct_fraction_visible for m in ms]),
+        id_switches=mean([float(m.id_switches) for m in ms]),
+        position_error=mean([m.position_error for m in ms]),
+        lock_fraction=mean([m.lock_fraction for m in ms]),
+    )
+
+
+def evaluate_memory(memory: TargetMemory, episodes: Iterable[Episode], **reset_kwargs: Any
+                    ) -> tuple[Summary, list[EpisodeMetrics]]:
+    """Run and score ``memory`` on every episode; returns the summary and the per-episode metrics."""
+    per = [evaluate(ep, run_memory(memory, ep, **reset_kwargs)) for ep in episodes]
+    return summarize(per), per

@@ -1,0 +1,183 @@
+"""The ``kalman`` memory: multi-object Kalman tracking of people and robots in the odometry frame, a target
+lock with identity confidence, an opponent belief and a window of the last k target beliefs."""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+from comatrack.contract import Detection, MemoryOutput, OpponentBelief, TargetBelief
+from comatrack.memory.config import KalmanMemoryConfig
+from comatrack.memory.frames import Frame
+from comatrack.memory.selection import TargetSelector
+from comatrack.memory.track import Track
+from comatrack.memory.tracker import Measurements, MultiObjectTracker
+from comatrack.registry import register
+
+
+@dataclass(frozen=True)
+class _Snapshot:
+    """A target belief kept in the odometry frame so the window can be re-expressed in the current frame."""
+
+    x: np.ndarray
+    P: np.ndarray
+    visible: bool
+    steps_since_seen: int
+    confidence: float
+    track_id: int
+    box: np.ndarray | None
+    view: str | None
+
+
+def fuse_views(detections: Sequence[Detection], grounding: np.ndarray, merge_distance: float
+               ) -> tuple[list[Detection], np.ndarray]:
+    """Drop detections without a floor point and fuse same-label detections from *different* views closer
+    than ``merge_distance`` (m): the higher-scored one is kept, with the covariance-weighted floor point and
+    the larger grounder score."""
+    keep = [i for i, d in enumerate(detections) if d.floor_xy is not None]
+    dets = [detections[i] for i in keep]
+    scores = np.asarray(grounding, dtype=float)[keep] if len(keep) else np.zeros(0)
+    if merge_distance <= 0 or len(dets) < 2 or len({d.view for d in dets}) < 2:
+        return dets, scores
+    xy = np.array([d.floor_xy for d in dets], dtype=float)
+    alive = np.ones(len(dets), dtype=bool)
+    out_d: list[Detection] = []
+    out_g: list[float] = []
+    for i in np.argsort([-d.score for d in dets]):
+        if not alive[i]:
+            continue
+        alive[i] = False
+        near = [j for j in np.flatnonzero(alive) if dets[j].view != dets[i].view and dets[j].label == dets[i].label
+                and np.hypot(*(xy[j] - xy[i])) < merge_distance]
+        det, g = dets[i], scores[i]
+        if near:
+            group = [i, *near]
+            alive[near] = False
+            covs = [np.asarray(dets[k].floor_cov, dtype=float) if dets[k].floor_cov is not None else np.eye(2) * 0.02
+                    for k in group]
+            info = [np.linalg.inv(c + np.eye(2) * 1e-9) for c in covs]
+            cov = np.linalg.inv(sum(info))
+            mean = cov @ sum(w @ xy[k] for w, k in zip(info, group))
+            det = Detection(view=det.view, box=det.box, score=det.score, label=det.label, embedding=det.embedding,
+                            floor_xy=mean, floor_cov=cov, extra=det.extra)
+            g = float(scores[group].max())
+        out_d.append(det)
+        out_g.append(g)
+    return out_d, np.asarray(out_g, dtype=float)
+
+
+@register("memory", "kalman")
+class KalmanMemory:
+    """Multi-object Kalman memory (filterpy, DeepSORT-like life cycle) with a target lock.
+
+    ``reset(selection=None)`` starts an episode; ``selection`` ("auto", "grounding", "first_in_view")
+    overrides ``config.selection`` for it. ``update(detections, grounding, odometry)`` takes one step's
+    detections (N), grounder scores (N,) and the odometry pose (3,) and returns a :class:`MemoryOutput`
+    whose beliefs and window are in the current robot frame.
+    """
+
+    def __init__(self, config: KalmanMemoryConfig | None = None, **overrides: Any) -> None:
+        base = config if config is not None else KalmanMemoryConfig()
+        self.config = KalmanMemoryConfig(**{**base.__dict__, **overrides}) if overrides else base
+        self.people = MultiObjectTracker(self.config, "person")
+        self.robots = MultiObjectTracker(self.config, "robot")
+        self.selector = TargetSelector(self.config)
+        self.reset()
+
+    def reset(self, selection: str | None = None) -> None:
+        """Forget everything; ``selection`` overrides the lock rule for this episode."""
+        self.people.reset()
+        self.robots.reset()
+        self.selector.reset(selection)
+        self.opponent_id: int | None = None
+        self.step_count = 0
+        self._window: deque[_Snapshot] = deque(maxlen=self.config.window)
+
+    # -- public ------------------------------------------------------------------------------------------
+    @property
+    def target_track(self) -> Track | None:
+        """The locked target's track (odometry frame), if any."""
+        lock = self.selector.lock_id
+        return None if lock is None else self.people.track(lock)
+
+    @property
+    def tracks(self) -> list[Track]:
+        """All live tracks, people then robots."""
+        return [*self.people.tracks, *self.robots.tracks]
+
+    def update(self, detections: Sequence[Detection], grounding: np.ndarray | Sequence[float] | None,
+               odometry: np.ndarray) -> MemoryOutput:
+        """One step: detections (N) in the robot frame, grounder scores (N,) (None = all equal), odometry (3,)."""
+        cfg = self.config
+        frame = Frame(odometry)
+        grounding = np.zeros(len(detections)) if grounding is None else np.asarray(grounding, dtype=float).ravel()
+        if grounding.shape != (len(detections),):
+            raise ValueError(f"grounding must have shape ({len(detections)},), got {grounding.shape}")
+        dets, scores = fuse_views(detections, grounding, cfg.merge_distance)
+        people = [k for k, d in enumerate(dets) if d.label != "robot"]
+        robots = [k for k, d in enumerate(dets) if d.label == "robot"]
+        person_scores = scores[people]
+        informative = person_scores.size > 1 and float(np.ptp(person_scores)) > cfg.grounding_tie_tol
+
+        step = self.step_count
+        lock = self.selector.lock_id
+        reid = self.selector.described
+        person_tracks = self.people.step(self._measurements([dets[k] for k in people], person_scores, frame),
+                                         step, protected=lock, appearance_reid=reid)
+        self.robots.step(self._measurements([dets[k] for k in robots], scores[robots], frame), step,
+                         protected=self.opponent_id)
+        target = self.selector.step(person_tracks, self.people.rival_d2, informative)
+        self.step_count += 1
+
+        if target is not None:
+            snap = _Snapshot(target.x.copy(), target.P.copy(), target.visible, target.time_since_update,
+                             self.selector.confidence, target.id,
+                             None if target.detection is None else target.detection.box,
+                             None if target.detection is None else target.detection.view)
+            self._window.append(snap)
+            belief = self._belief(snap, frame)
+        else:
+            belief = None
+        window = tuple(self._belief(s, frame) for s in self._window)
+        return MemoryOutput(target=belief, opponent=self._opponent(frame), window=window)
+
+    # -- helpers -----------------------------------------------------------------------------------------
+    def _measurements(self, dets: list[Detection], grounding: np.ndarray, frame: Frame) -> Measurements:
+        cfg = self.config
+        n = len(dets)
+        xy = np.array([d.floor_xy for d in dets], dtype=float).reshape(n, 2)
+        R = np.empty((n, 2, 2))
+        for k, d in enumerate(dets):
+            R[k] = np.asarray(d.floor_cov, dtype=float) if d.floor_cov is not None else np.eye(2) * cfg.measurement_std**2
+        R = frame.cov_to_odom(R) + np.eye(2) * cfg.min_measurement_std**2
+        has = np.array([d.embedding is not None for d in dets], dtype=bool)
+        emb = None
+        if has.any():
+            size = next(np.asarray(d.embedding).size for d in dets if d.embedding is not None)
+            emb = np.zeros((n, size))
+            for k, d in enumerate(dets):
+                if d.embedding is not None:
+                    emb[k] = np.asarray(d.embedding, dtype=float).ravel()
+        return Measurements(frame.points_to_odom(xy), R, emb, has, grounding, xy, dets)
+
+    def _belief(self, snap: _Snapshot, frame: Frame) -> TargetBelief:
+        position, velocity, cov = frame.state_to_robot(snap.x, snap.P)
+        return TargetBelief(position=position, velocity=velocity, covariance=cov, visible=snap.visible,
+                            steps_since_seen=snap.steps_since_seen, identity_confidence=snap.confidence,
+                            track_id=snap.track_id, box=snap.box, view=snap.view)
+
+    def _opponent(self, frame: Frame) -> OpponentBelief | None:
+        confirmed = [t for t in self.robots.tracks if t.is_confirmed]
+        track = next((t for t in confirmed if t.id == self.opponent_id), None)
+        if track is None:
+            if not confirmed:
+                self.opponent_id = None
+                return None
+            track = max(confirmed, key=lambda t: t.hits)
+            self.opponent_id = track.id
+        position, velocity, cov = frame.state_to_robot(track.x, track.P)
+        return OpponentBelief(position=position, velocity=velocity, covariance=cov, visible=track.visible,
+                              steps_since_seen=track.time_since_update, track_id=track.id)

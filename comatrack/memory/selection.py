@@ -1,0 +1,135 @@
+"""Target selection: which track is the target, and how sure the memory is of it.
+
+The lock is made once and kept:
+
+* ``grounding`` (described instruction, DT): the visible track with the highest grounder score;
+* ``first_in_view`` (generic "first person in your line of sight", AT): the visible person nearest the front
+  camera axis (smallest |bearing| in the robot frame) at the start;
+* ``auto``: first-in-view until some step's grounder scores differ (spread > ``grounding_tie_tol``), grounding
+  from then on for the rest of the episode.
+
+Identity confidence c in [0, 1] (a heuristic, not a probability) follows per-step evidence with an EMA:
+a match pulls c toward q_motion * q_appearance * q_grounding (each in [0, 1]: 1 for a perfect match, 0.5 at
+a gate edge; q_grounding < 1 when another detection out-scores the target's by up to ``grounding_margin``);
+a look-alike inside the target's gate costs up to ``ambiguity_penalty`` per step; an unseen step multiplies c
+by ``coast_confidence_decay``. Under ``reacquire_threshold`` the lock is re-acquired: with grounding, by a
+visible track whose grounding EMA beats the lock's by ``grounding_margin``; in either mode, when the locked
+track is deleted, by the visible track nearest the last belief (generic) or best grounded (described).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from comatrack.memory.config import SELECTIONS, KalmanMemoryConfig
+from comatrack.memory.track import Track
+
+BEARING_SCALE: float = 0.2
+"""Bearing gap (rad) between the two people nearest the front axis that makes a first-in-view lock sure."""
+
+
+def bearing(xy: np.ndarray) -> float:
+    """|bearing| (rad) of a robot-frame floor point (2,) from the front camera axis."""
+    return abs(math.atan2(float(xy[1]), float(xy[0])))
+
+
+class TargetSelector:
+    """Holds the target lock (a track id) and its identity confidence."""
+
+    def __init__(self, cfg: KalmanMemoryConfig) -> None:
+        self.cfg = cfg
+        self.reset()
+
+    def reset(self, selection: str | None = None) -> None:
+        selection = self.cfg.selection if selection is None else selection
+        if selection not in SELECTIONS:
+            raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}, got {selection!r}")
+        self.selection = selection
+        self.described = selection == "grounding"
+        self.lock_id: int | None = None
+        self.confidence = 0.0
+        self.last_xy: np.ndarray | None = None
+        self.switches = 0
+
+    @property
+    def mode(self) -> str:
+        """The rule in force: ``grounding`` or ``first_in_view``."""
+        return "grounding" if self.described else "first_in_view"
+
+    def step(self, tracks: Sequence[Track], rival_d2: dict[int, float], informative: bool) -> Track | None:
+        """Update the lock after the tracker's step. ``informative``: this step's grounder scores differ."""
+        cfg = self.cfg
+        if self.selection == "auto" and informative:
+            self.described = True
+        lock = next((t for t in tracks if t.id == self.lock_id), None) if self.lock_id is not None else None
+        visible = [t for t in tracks if t.visible]
+        if lock is None:
+            lock = self._acquire(visible)
+        else:
+            self._update_confidence(lock, visible, rival_d2, informative)
+            if self.described and self.confidence < cfg.reacquire_threshold:
+                lock = self._maybe_switch(lock, visible)
+        if lock is not None:
+            self.last_xy = lock.x[:2].copy()
+        return lock
+
+    # -- acquisition -------------------------------------------------------------------------------------
+    def _acquire(self, visible: list[Track]) -> Track | None:
+        if not visible:
+            self.lock_id = None
+            return None
+        lost = self.lock_id is not None or self.last_xy is not None
+        if self.described:
+            ranked = sorted(visible, key=lambda t: t.last_grounding if not lost else t.grounding, reverse=True)
+            margin = (ranked[0].last_grounding - ranked[1].last_grounding) if len(ranked) > 1 else self.cfg.grounding_margin
+            confidence = 0.5 + 0.5 * (1.0 - math.exp(-max(margin, 0.0) / self.cfg.grounding_margin))
+        elif lost:
+            ranked = sorted(visible, key=lambda t: float(np.linalg.norm(t.x[:2] - self.last_xy)))
+            confidence = 0.5 * self.cfg.reacquire_threshold
+        else:
+            ranked = sorted(visible, key=lambda t: bearing(t.detection.floor_xy))
+            gap = bearing(ranked[1].detection.floor_xy) - bearing(ranked[0].detection.floor_xy) if len(ranked) > 1 else math.inf
+            confidence = 0.5 + 0.5 * (1.0 - math.exp(-gap / BEARING_SCALE))
+        if lost:
+            self.switches += 1
+            confidence *= 0.5
+        self.lock_id = ranked[0].id
+        self.confidence = float(confidence)
+        return ranked[0]
+
+    def _maybe_switch(self, lock: Track, visible: list[Track]) -> Track:
+        others = [t for t in visible if t.id != lock.id and t.is_confirmed]
+        if not others:
+            return lock
+        best = max(others, key=lambda t: t.grounding)
+        margin = best.grounding - lock.grounding
+        if margin <= self.cfg.grounding_margin:
+            return lock
+        self.lock_id = best.id
+        self.switches += 1
+        self.confidence = float(0.5 + 0.5 * (1.0 - math.exp(-margin / self.cfg.grounding_margin))) * 0.8
+        return best
+
+    # -- confidence --------------------------------------------------------------------------------------
+    def _update_confidence(self, lock: Track, visible: list[Track], rival_d2: dict[int, float],
+                           informative: bool) -> None:
+        cfg = self.cfg
+        if not lock.visible:
+            self.confidence *= cfg.coast_confidence_decay
+            return
+        q = 1.0 - 0.5 * min(1.0, lock.match_d2 / cfg.gate_chi2)
+        if lock.match_app is not None:
+            q *= 1.0 - 0.5 * min(1.0, lock.match_app / cfg.appearance_gate)
+        if self.described and informative:
+            best_other = max((t.last_grounding for t in visible if t.id != lock.id), default=-math.inf)
+            deficit = best_other - lock.last_grounding
+            if deficit > 0:
+                q *= max(0.0, 1.0 - deficit / cfg.grounding_margin)
+        self.confidence += cfg.confidence_rate * (q - self.confidence)
+        rival = rival_d2.get(lock.id, math.inf)
+        if rival < cfg.gate_chi2:
+            self.confidence *= 1.0 - cfg.ambiguity_penalty * (1.0 - rival / cfg.gate_chi2)
+        self.confidence = float(min(1.0, max(0.0, self.confidence)))

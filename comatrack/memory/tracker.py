@@ -1,0 +1,142 @@
+"""Multi-object tracker over floor points in the odometry frame (one label), in the spirit of DeepSORT:
+predict, a matching cascade (fresh tracks, then coasting ones, then appearance re-identification, then
+tentative ones), update, births and deletions."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from comatrack.contract import Detection
+from comatrack.memory.association import appearance_distance, assign, combined_cost, mahalanobis_sq
+from comatrack.memory.config import KalmanMemoryConfig
+from comatrack.memory.track import MotionModel, Track, TrackState
+
+
+@dataclass
+class Measurements:
+    """One step's detections of one label, in the odometry frame.
+
+    ``z`` (N, 2) m, ``R`` (N, 2, 2) m^2, ``embeddings`` (N, D) or None, ``has_embedding`` (N,) bool,
+    ``grounding`` (N,) grounder scores, ``robot_xy`` (N, 2) robot-frame points, ``detections`` the sources.
+    """
+
+    z: np.ndarray
+    R: np.ndarray
+    embeddings: np.ndarray | None
+    has_embedding: np.ndarray
+    grounding: np.ndarray
+    robot_xy: np.ndarray
+    detections: list[Detection]
+
+    def __len__(self) -> int:
+        return len(self.detections)
+
+
+class MultiObjectTracker:
+    """Tracks of one label. ``step`` runs one predict/associate/update cycle and returns the live tracks."""
+
+    def __init__(self, cfg: KalmanMemoryConfig, label: str) -> None:
+        self.cfg = cfg
+        self.label = label
+        self.model = MotionModel.from_config(cfg)
+        self.tracks: list[Track] = []
+        self._next_id = 0
+        self._id_offset = {"person": 0, "robot": 100000}.get(label, 200000)
+        self.rival_d2: dict[int, float] = {}
+        """Per matched track id: smallest d^2 of another look-alike detection inside its gate (inf if none)."""
+
+    def reset(self) -> None:
+        self.tracks = []
+        self._next_id = 0
+        self.rival_d2 = {}
+
+    def track(self, track_id: int) -> Track | None:
+        for t in self.tracks:
+            if t.id == track_id:
+                return t
+        return None
+
+    def step(self, meas: Measurements, step: int, protected: int | None = None,
+             appearance_reid: bool = False) -> list[Track]:
+        """Advance every track one step and associate ``meas``. ``protected`` is the locked target's track
+        id (deleted only after ``target_max_age``); ``appearance_reid`` allows re-identifying coasting
+        tracks by appearance outside the motion gate (only sensible when people look different)."""
+        cfg = self.cfg
+        for t in self.tracks:
+            t.predict()
+        n = len(meas)
+        d2 = mahalanobis_sq(self.tracks, meas.z, meas.R)
+        app = appearance_distance(self.tracks, meas.embeddings, meas.has_embedding)
+        cost = combined_cost(d2, app, cfg.gate_chi2, cfg.appearance_gate, cfg.appearance_weight)
+        free = np.ones(n, dtype=bool)
+        matches: list[tuple[int, int]] = []
+
+        fresh = [i for i, t in enumerate(self.tracks) if t.is_confirmed and t.time_since_update == 1]
+        coasting = [i for i, t in enumerate(self.tracks) if t.is_confirmed and t.time_since_update > 1]
+        tentative = [i for i, t in enumerate(self.tracks) if t.state is TrackState.TENTATIVE]
+        for rows in (fresh, coasting):
+            matches += self._match(rows, cost, free)
+        if appearance_reid and coasting:
+            matches += self._match_by_appearance(coasting, matches, meas, app, free)
+        matches += self._match(tentative, cost, free)
+
+        self.rival_d2 = {}
+        similar = np.isnan(app) | (app <= cfg.appearance_gate)
+        in_gate = (d2 <= cfg.gate_chi2) & similar
+        matched_rows = set()
+        for i, j in matches:
+            t = self.tracks[i]
+            matched_rows.add(i)
+            others = in_gate[i].copy()
+            others[j] = False
+            self.rival_d2[t.id] = float(d2[i, others].min()) if others.any() else float("inf")
+            a = None if np.isnan(app[i, j]) else float(app[i, j])
+            t.update(meas.z[j], meas.R[j], meas.detections[j], float(meas.grounding[j]), step, d2[i, j], a,
+                     add_appearance=not others.any())
+        for i, t in enumerate(self.tracks):
+            if i not in matched_rows:
+                t.mark_missed(protected=(t.id == protected))
+        for j in np.flatnonzero(free):
+            self.tracks.append(Track(self._id_offset + self._next_id, self.label, meas.z[j], meas.R[j], self.model,
+                                     cfg, meas.detections[j], float(meas.grounding[j]), step))
+            self._next_id += 1
+        self.tracks = [t for t in self.tracks if t.state is not TrackState.DELETED]
+        return self.tracks
+
+    @staticmethod
+    def _match(rows: list[int], cost: np.ndarray, free: np.ndarray) -> list[tuple[int, int]]:
+        cols = np.flatnonzero(free)
+        if not rows or cols.size == 0:
+            return []
+        pairs = assign(cost[np.ix_(rows, cols)])
+        out = [(rows[r], int(cols[c])) for r, c in pairs]
+        for _, j in out:
+            free[j] = False
+        return out
+
+    def _match_by_appearance(self, coasting: list[int], matches: list[tuple[int, int]], meas: Measurements,
+                             app: np.ndarray, free: np.ndarray) -> list[tuple[int, int]]:
+        """Re-identify coasting tracks left unmatched by a close appearance match to their gallery, within the
+        distance a walker could cover since it was last seen (``reid_speed``)."""
+        cfg = self.cfg
+        taken = {i for i, _ in matches}
+        rows = [i for i in coasting if i not in taken]
+        cols = np.flatnonzero(free)
+        if not rows or cols.size == 0:
+            return []
+        cost = np.full((len(rows), cols.size), 1e6)
+        for r, i in enumerate(rows):
+            t = self.tracks[i]
+            reach = cfg.reid_speed * t.time_since_update * cfg.dt + 3.0 * cfg.measurement_std
+            dist = np.linalg.norm(meas.z[cols] - t.last_xy, axis=1)
+            a = app[i, cols]
+            ok = (dist <= reach) & ~np.isnan(a) & (a <= cfg.reid_appearance_gate)
+            cost[r, ok] = a[ok]
+        pairs = assign(cost)
+        out = [(rows[r], int(cols[c])) for r, c in pairs]
+        for _, j in out:
+            free[j] = False
+        return out
