@@ -1,0 +1,203 @@
+"""Camera geometry for perception: pixel -> floor, lidar range refinement and multi-view fusion.
+
+All points are in the robot frame (m); boxes are ``(x0, y0, x1, y1)`` pixels. The floor is the plane
+z = 0; the lidar is assumed to sit at the robot-frame origin (its rays are bearings about z).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Sequence
+
+import numpy as np
+
+from comatrack.contract import CameraInfo, Detection
+from comatrack.geometry import wrap_angle
+
+from .common import l2_normalise, require
+
+NOMINAL_HEIGHT: float = 1.75
+"""Nominal person height (m) used when the feet are cut off by the image's bottom edge."""
+
+
+def ray_plane_point(camera: CameraInfo, pixels: np.ndarray, z: float = 0.0) -> np.ndarray:
+    """Robot-frame points (N, 3) where pixel rays (N, 2) cross the plane at height ``z`` (m).
+
+    Rays that do not reach the plane in front of the camera give NaN rows.
+    """
+    rays = camera.pixel_rays(pixels)
+    origin = camera.position
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (z - origin[2]) / rays[:, 2]
+    t = np.where(np.isfinite(t) & (t > 0), t, np.nan)
+    return origin[None, :] + t[:, None] * rays
+
+
+def floor_point(camera: CameraInfo, pixel: np.ndarray) -> np.ndarray | None:
+    """Floor point (2,) in the robot frame under pixel (2,), or ``None`` when the ray misses the floor."""
+    point = ray_plane_point(camera, np.asarray(pixel, dtype=float).reshape(1, 2))[0]
+    return None if not np.all(np.isfinite(point)) else point[:2]
+
+
+def box_floor_point(camera: CameraInfo, box: np.ndarray, pixel_sigma: float = 1.0,
+                    height: float = NOMINAL_HEIGHT, bottom_visible: bool = True) -> tuple[np.ndarray, np.ndarray] | None:
+    """Floor point (2,) and covariance (2, 2) (m^2) of the object in ``box``.
+
+    Uses the box's bottom centre on the floor; when the bottom touches the image's bottom edge (feet cut
+    off) or ``bottom_visible`` is False (feet occluded) it uses the top centre on the plane ``z = height``
+    instead. The covariance propagates a
+    ``pixel_sigma`` (px) error on that pixel through the projection (finite differences). ``None`` when
+    neither ray reaches its plane.
+    """
+    x0, y0, x1, y1 = (float(v) for v in box)
+    u = 0.5 * (x0 + x1)
+    truncated = (y1 >= camera.height - 1.0 or not bottom_visible) and y0 > 1.0
+    pixel, z = ((u, y0), height) if truncated else ((u, y1), 0.0)
+    pixels = np.array([pixel, (pixel[0] + pixel_sigma, pixel[1]), (pixel[0], pixel[1] + pixel_sigma)])
+    points = ray_plane_point(camera, pixels, z)[:, :2]
+    if not np.all(np.isfinite(points[0])):
+        return None
+    jac = np.column_stack([points[1] - points[0], points[2] - points[0]])
+    if not np.all(np.isfinite(jac)):  # perturbed ray went over the horizon: fall back to a large spread
+        spread = max(1.0, float(np.linalg.norm(points[0])))
+        return points[0], np.eye(2) * spread ** 2
+    cov = jac @ jac.T + np.eye(2) * 1e-4
+    return points[0], cov
+
+
+def box_bearings(camera: CameraInfo, box: np.ndarray) -> tuple[float, float]:
+    """Bearing interval (rad, robot frame, about the origin) spanned by the box's left and right edges.
+
+    Returned as ``(centre, half_width)``; bearings come from the pixel rays at the box's mid height.
+    """
+    x0, y0, x1, y1 = (float(v) for v in box)
+    v = 0.5 * (y0 + y1)
+    rays = camera.pixel_rays(np.array([[x0, v], [x1, v], [0.5 * (x0 + x1), v]]))
+    angles = np.arctan2(rays[:, 1], rays[:, 0])
+    half = 0.5 * abs(float(wrap_angle(angles[0] - angles[1])))
+    return float(angles[2]), half
+
+
+@dataclass(frozen=True)
+class LidarRefiner:
+    """Replaces an image-based floor point's range by the lidar's when a ray hits the object.
+
+    ``body_radius`` (m): distance from the struck surface to the body centre; ``window`` (m): how far the
+    lidar range may differ from the image estimate (the larger of this and 3 sigma); ``range_sigma`` (m):
+    radial standard deviation of the refined point.
+    """
+
+    body_radius: float = 0.2
+    window: float = 1.0
+    range_sigma: float = 0.05
+
+    def __post_init__(self) -> None:
+        require(self.body_radius >= 0, "body_radius", "must be >= 0")
+        require(self.window > 0, "window", "must be > 0")
+        require(self.range_sigma > 0, "range_sigma", "must be > 0")
+
+    def refine(self, floor_xy: np.ndarray, floor_cov: np.ndarray, bearing: tuple[float, float],
+               ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """``(floor_xy (2,), floor_cov (2, 2), refined)`` using lidar rays (N,) inside ``bearing``."""
+        centre, half = bearing
+        inside = valid & (np.abs(wrap_angle(angles - centre)) <= max(half, 1e-3))
+        if not np.any(inside):
+            return floor_xy, floor_cov, False
+        expected = float(np.linalg.norm(floor_xy))
+        radial_sigma = float(np.sqrt(max(np.trace(floor_cov), 1e-6)))
+        window = max(self.window, 3.0 * radial_sigma)
+        candidates = inside & (np.abs(ranges - expected) <= window)
+        if not np.any(candidates):
+            return floor_xy, floor_cov, False
+        near = float(np.min(ranges[candidates]))
+        surface = candidates & (ranges <= near + 2.0 * self.body_radius)
+        angle = float(np.arctan2(np.mean(np.sin(angles[surface])), np.mean(np.cos(angles[surface]))))
+        distance = float(np.mean(ranges[surface])) + self.body_radius
+        direction = np.array([np.cos(angle), np.sin(angle)])
+        normal = np.array([-direction[1], direction[0]])
+        tangential_sigma = max(distance * max(half, 0.01) * 0.5, 0.02)
+        cov = (self.range_sigma ** 2) * np.outer(direction, direction) + tangential_sigma ** 2 * np.outer(normal, normal)
+        return distance * direction, cov, True
+
+
+def fuse_views(detections: Sequence[Detection], distance: float = 0.6) -> list[Detection]:
+    """Merge detections of one object seen in different views into one detection.
+
+    Two detections merge when they carry the same label, come from different views and their floor points
+    are within ``distance`` (m). The merged detection keeps the view and box of its largest member, the top
+    score, the covariance-weighted floor point, the mean (re-normalised) embedding, and lists every member's
+    ``(view, box)`` in ``extra["parts"]``. Detections without a floor point pass through unchanged (with
+    ``parts``). Greedy, highest score first.
+    """
+    require(distance > 0, "distance", "must be > 0")
+    order = sorted(range(len(detections)), key=lambda i: -detections[i].score)
+    groups: list[list[int]] = []
+    for i in order:
+        det = detections[i]
+        placed = False
+        if det.floor_xy is not None:
+            for group in groups:
+                head = detections[group[0]]
+                if (head.floor_xy is not None and head.label == det.label
+                        and det.view not in {detections[j].view for j in group}
+                        and float(np.linalg.norm(head.floor_xy - det.floor_xy)) < distance):
+                    group.append(i)
+                    placed = True
+                    break
+        if not placed:
+            groups.append([i])
+    return [_merge([detections[i] for i in group]) for group in groups]
+
+
+def _merge(members: list[Detection]) -> Detection:
+    parts = tuple(part for det in members for part in det.extra.get("parts", ((det.view, np.asarray(det.box)),)))
+    if len(members) == 1:
+        det = members[0]
+        return replace(det, extra={**det.extra, "parts": parts})
+    areas = [float((d.box[2] - d.box[0]) * (d.box[3] - d.box[1])) for d in members]
+    main = members[int(np.argmax(areas))]
+    infos = [np.linalg.inv(d.floor_cov if d.floor_cov is not None else np.eye(2)) for d in members]
+    cov = np.linalg.inv(sum(infos))
+    xy = cov @ sum(info @ d.floor_xy for info, d in zip(infos, members))
+    embeddings = [d.embedding for d in members if d.embedding is not None]
+    embedding = l2_normalise(np.mean(embeddings, axis=0)) if embeddings else None
+    return replace(main, score=max(d.score for d in members), floor_xy=xy, floor_cov=cov,
+                   embedding=embedding, extra={**main.extra, "parts": parts})
+
+
+def locate(camera: CameraInfo, box: np.ndarray, lidar: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+           refiner: LidarRefiner | None, pixel_sigma: float = 1.0, height: float = NOMINAL_HEIGHT,
+           bottom_visible: bool = True) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
+    """Floor point (2,), covariance (2, 2) and whether lidar refined it, for an object in ``box``
+    (``height`` m tall; see :func:`box_floor_point` for ``bottom_visible``).
+
+    ``lidar`` is ``(ranges, angles, valid)`` from :func:`comatrack.perception.common.clean_lidar`;
+    ``(None, None, False)`` when the box cannot be put on the floor.
+    """
+    located = box_floor_point(camera, box, pixel_sigma, height, bottom_visible)
+    if located is None:
+        return None, None, False
+    xy, cov = located
+    if lidar is None or refiner is None:
+        return xy, cov, False
+    return refiner.refine(xy, cov, box_bearings(camera, box), *lidar)
+
+
+def cylinder_box(camera: CameraInfo, xy: np.ndarray, radius: float, z0: float, z1: float) -> np.ndarray | None:
+    """Pixel box (4,) of a vertical cylinder at floor point ``xy`` (m) between heights ``z0``..``z1``,
+    clipped to the image; ``None`` when it is behind the camera or outside the image."""
+    centre = np.asarray(xy, dtype=float)
+    d = centre - camera.position[:2]
+    dist = float(np.linalg.norm(d))
+    if dist < 1e-6:
+        return None
+    n = np.array([-d[1], d[0]]) / dist * radius
+    pts = np.array([[*(centre + n), z0], [*(centre - n), z0], [*(centre + n), z1], [*(centre - n), z1]])
+    uv, depth = camera.project(pts)
+    if np.any(depth < 0.1):
+        return None
+    x0, y0 = np.clip(uv.min(axis=0), 0, [camera.width, camera.height])
+    x1, y1 = np.clip(uv.max(axis=0), 0, [camera.width, camera.height])
+    if x1 - x0 < 1.0 or y1 - y0 < 1.0:
+        return None
+    return np.array([x0, y0, x1, y1])

@@ -1,0 +1,318 @@
+"""Perception stages on synthetic scenes: geometry, oracle and classical detectors, HSV re-ID, keywords."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from comatrack import registry
+from comatrack.contract import Detection, Detector, Embedder, Grounder
+from comatrack.perception import (ClassicalDetector, HSVEmbedder, KeywordGrounder, OracleDetector,
+                                  PerceptionInputError, box_floor_point, floor_point, fuse_views,
+                                  parse_instruction)
+from comatrack.perception.classical import cluster_scan
+from comatrack.perception.common import box_iou, clean_lidar
+from comatrack.perception.projection import LidarRefiner, cylinder_box
+from comatrack.perception.synthetic import (SyntheticPerson, SyntheticRobot, SyntheticScene, make_cameras,
+                                            random_scene, render)
+
+CAMERAS = make_cameras()
+
+
+def _scene(*people: SyntheticPerson, robots: tuple[SyntheticRobot, ...] = (), instruction: str = "") -> SyntheticScene:
+    return SyntheticScene(people=tuple(people), robots=robots, instruction=instruction)
+
+
+# --- geometry -------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("view", ["front", "left", "rear", "right"])
+def test_floor_point_round_trips_through_camera_model(view: str) -> None:
+    camera = CAMERAS[view]
+    yaw = {"front": 0.0, "left": np.pi / 2, "rear": np.pi, "right": -np.pi / 2}[view]
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        r, a = rng.uniform(1.5, 8.0), yaw + rng.uniform(-0.6, 0.6)
+        point = np.array([r * np.cos(a), r * np.sin(a), 0.0])
+        uv, depth = camera.project(point)
+        assert depth[0] > 0
+        assert 0 <= uv[0, 0] < camera.width and camera.height / 2 < uv[0, 1] < camera.height
+        back = floor_point(camera, uv[0])
+        np.testing.assert_allclose(back, point[:2], atol=1e-9)
+
+
+def test_pixel_above_horizon_has_no_floor_point() -> None:
+    camera = CAMERAS["front"]
+    assert floor_point(camera, np.array([64.0, 10.0])) is None
+
+
+def test_box_floor_point_uses_head_when_feet_are_hidden() -> None:
+    camera = CAMERAS["front"]
+    head = camera.project(np.array([3.0, 0.0, 1.75]))[0][0]
+    box = np.array([head[0] - 5, head[1], head[0] + 5, 55.0])  # bottom at the occluder's top edge
+    xy, cov = box_floor_point(camera, box, bottom_visible=False)
+    np.testing.assert_allclose(xy, [3.0, 0.0], atol=1e-6)
+    assert cov.shape == (2, 2) and np.all(np.linalg.eigvalsh(cov) > 0)
+    naive, _ = box_floor_point(camera, box)
+    assert naive[0] > 4.5  # the bottom edge alone would put it far away
+
+
+def test_floor_covariance_grows_with_distance() -> None:
+    camera = CAMERAS["front"]
+    spreads = []
+    for r in (2.0, 6.0):
+        box = cylinder_box(camera, np.array([r, 0.0]), 0.25, 0.0, 1.75)
+        spreads.append(np.trace(box_floor_point(camera, box)[1]))
+    assert spreads[1] > 4 * spreads[0]
+
+
+def test_lidar_refiner_snaps_range_to_the_lidar_hit() -> None:
+    angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    ranges = np.full(360, 10.0)
+    hit = np.abs(angles - 0.2) < 0.04
+    ranges[hit] = 4.0
+    refiner = LidarRefiner(body_radius=0.2)
+    guess = 4.8 * np.array([np.cos(0.2), np.sin(0.2)])
+    xy, cov, refined = refiner.refine(guess, np.eye(2) * 0.3, (0.2, 0.05), ranges, angles, ranges < 9.9)
+    assert refined
+    assert abs(np.linalg.norm(xy) - 4.2) < 0.02
+    assert abs(np.arctan2(xy[1], xy[0]) - 0.2) < 0.01
+    assert np.trace(cov) < 0.3
+    _, _, refined = refiner.refine(guess, np.eye(2) * 0.01, (-1.0, 0.05), ranges, angles, ranges < 9.9)
+    assert not refined  # no lidar support in that bearing
+
+
+def test_fusion_merges_one_person_seen_in_two_views_only() -> None:
+    a = Detection("front", np.array([120.0, 10, 128, 60]), 0.9, floor_xy=np.array([2.0, -2.0]),
+                  floor_cov=np.eye(2) * 0.04, embedding=np.array([1.0, 0.0]))
+    b = Detection("right", np.array([0.0, 10, 20, 60]), 0.8, floor_xy=np.array([2.1, -2.1]),
+                  floor_cov=np.eye(2) * 0.01, embedding=np.array([0.0, 1.0]))
+    far = Detection("right", np.array([60.0, 10, 70, 60]), 0.7, floor_xy=np.array([0.0, -4.0]))
+    same_view = Detection("front", np.array([100.0, 10, 110, 60]), 0.6, floor_xy=np.array([2.05, -2.0]))
+    fused = fuse_views([a, b, far, same_view])
+    assert len(fused) == 3
+    merged = next(d for d in fused if len(d.extra["parts"]) == 2)
+    assert {p[0] for p in merged.extra["parts"]} == {"front", "right"}
+    assert merged.view == "right"  # the larger box
+    assert merged.score == pytest.approx(0.9)
+    np.testing.assert_allclose(merged.floor_xy, [2.08, -2.08], atol=1e-9)  # covariance-weighted
+    assert np.linalg.norm(merged.embedding) == pytest.approx(1.0)
+
+
+def test_box_iou() -> None:
+    iou = box_iou(np.array([[0, 0, 10, 10]]), np.array([[0, 0, 10, 10], [5, 0, 15, 10], [20, 20, 30, 30]]))
+    np.testing.assert_allclose(iou[0], [1.0, 1 / 3, 0.0])
+
+
+# --- detectors ------------------------------------------------------------------------------------------
+
+DETECTORS = [OracleDetector, ClassicalDetector]
+
+
+@pytest.mark.parametrize("factory", DETECTORS)
+def test_detector_finds_person_in_front_and_nothing_in_empty_room(factory) -> None:
+    detector = factory()
+    assert isinstance(detector, Detector)
+    obs = render(_scene(SyntheticPerson(3.0, 0.2, "red", "black")))
+    dets = detector.detect(obs)
+    assert len(dets) == 1
+    det = dets[0]
+    assert det.view == "front" and det.label == "person"
+    truth = box_iou(det.box, _truth_box(obs, "front", 1000))[0, 0]
+    assert truth > 0.6
+    assert np.linalg.norm(det.floor_xy - [3.0, 0.2]) < 0.15
+    assert detector.detect(render(_scene())) == []
+
+
+def _truth_box(obs, view: str, seg_id: int) -> np.ndarray:
+    rows, cols = np.nonzero(obs.segmentation[view] == seg_id)
+    return np.array([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1], dtype=float)
+
+
+@pytest.mark.parametrize("factory", DETECTORS)
+def test_detector_fuses_person_on_the_seam_of_two_views(factory) -> None:
+    obs = render(_scene(SyntheticPerson(2.5, -2.5, "green", "white")))
+    assert {v for v in obs.segmentation if np.any(obs.segmentation[v] == 1000)} == {"front", "right"}
+    dets = factory().detect(obs)
+    assert len(dets) == 1
+    assert np.linalg.norm(dets[0].floor_xy - [2.5, -2.5]) < 0.3
+
+
+@pytest.mark.parametrize("factory", DETECTORS)
+def test_detector_labels_robots(factory) -> None:
+    obs = render(_scene(SyntheticPerson(4.0, 1.5, "blue", "grey"), robots=(SyntheticRobot(-2.0, 0.3),)))
+    dets = factory().detect(obs)
+    labels = sorted(d.label for d in dets)
+    assert labels == ["person", "robot"]
+    robot = next(d for d in dets if d.label == "robot")
+    assert robot.view == "rear" and np.linalg.norm(robot.floor_xy - [-2.0, 0.3]) < 0.35
+
+
+@pytest.mark.parametrize("factory", DETECTORS)
+def test_detectors_recall_people_in_random_scenes(factory) -> None:
+    rng = np.random.default_rng(11)
+    found = total = 0
+    for _ in range(8):
+        obs = render(random_scene(rng, n_people=3, max_distance=5.0), noise=3.0, rng=rng)
+        truth = {sid for seg in obs.segmentation.values() for sid in np.unique(seg) if 1000 <= sid < 2000}
+        dets = factory().detect(obs)
+        for sid in truth:
+            views = [v for v in obs.segmentation if np.any(obs.segmentation[v] == sid)]
+            boxes = [(v, _truth_box(obs, v, sid)) for v in views]
+            total += 1
+            found += any(p[0] == v and box_iou(p[1], b)[0, 0] >= 0.5
+                         for d in dets for p in d.extra["parts"] for v, b in boxes)
+    assert found / total >= 0.8
+
+
+def test_oracle_needs_segmentation() -> None:
+    obs = render(_scene(SyntheticPerson(3.0, 0.0)), segmentation=False)
+    with pytest.raises(PerceptionInputError, match="segmentation"):
+        OracleDetector().detect(obs)
+
+
+def test_oracle_places_a_person_whose_feet_are_hidden_by_a_robot() -> None:
+    obs = render(_scene(SyntheticPerson(5.0, 0.0), robots=(SyntheticRobot(1.4, 0.0),)))
+    person = next(d for d in OracleDetector().detect(obs) if d.label == "person")
+    assert np.linalg.norm(person.floor_xy - [5.0, 0.0]) < 0.5
+
+
+def test_lidar_clusters_split_at_range_jumps() -> None:
+    angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    ranges = np.full(360, 8.0)
+    ranges[(angles > 0.1) & (angles < 0.2)] = 3.0
+    clusters = cluster_scan(ranges, angles, np.ones(360, bool))
+    assert len(clusters) == 2
+    widths = sorted((c.width, front) for c, front in clusters)
+    assert widths[0][1] and widths[0][0] == pytest.approx(2 * 3.0 * np.sin(0.04), rel=0.3)
+    assert not widths[1][1]  # the wall behind stands in front of nothing
+
+
+# --- bad input ------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("factory", DETECTORS)
+def test_wrong_image_shape_raises_clear_error(factory) -> None:
+    obs = render(_scene(SyntheticPerson(3.0, 0.0)))
+    images = dict(obs.images)
+    images["left"] = images["left"][:, :, 0]
+    bad = dataclasses.replace(obs, images=images)
+    if factory is OracleDetector:
+        segs = dict(obs.segmentation)
+        segs["left"] = segs["left"][:10]
+        bad = dataclasses.replace(obs, segmentation=segs)
+    with pytest.raises(PerceptionInputError, match="left"):
+        factory().detect(bad)
+
+
+@pytest.mark.parametrize("factory", DETECTORS)
+def test_missing_view_raises_clear_error(factory) -> None:
+    obs = render(_scene(SyntheticPerson(3.0, 0.0)))
+    cameras = {k: v for k, v in obs.cameras.items() if k != "rear"}
+    with pytest.raises(PerceptionInputError, match="rear"):
+        factory().detect(dataclasses.replace(obs, cameras=cameras))
+
+
+@pytest.mark.parametrize("factory", DETECTORS)
+def test_nan_lidar_is_ignored_not_fatal(factory) -> None:
+    obs = render(_scene(SyntheticPerson(3.0, 0.0)))
+    lidar = obs.lidar.copy()
+    lidar[::3] = np.nan
+    dets = factory().detect(dataclasses.replace(obs, lidar=lidar))
+    assert len(dets) == 1 and np.all(np.isfinite(dets[0].floor_xy))
+    all_nan = dataclasses.replace(obs, lidar=np.full_like(lidar, np.nan))
+    assert isinstance(factory().detect(all_nan), list)
+
+
+def test_clean_lidar_rejects_mismatched_shapes() -> None:
+    obs = render(_scene())
+    with pytest.raises(PerceptionInputError, match="angles"):
+        clean_lidar(dataclasses.replace(obs, lidar_angles=obs.lidar_angles[:-1]))
+
+
+# --- configs and registry -------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("kind,name,param,value", [
+    ("detector", "oracle", "min_pixels", 0),
+    ("detector", "hsv", "skin_threshold", 2.0),
+    ("detector", "classical", "jump", -1.0),
+    ("embedder", "hsv", "hue_bins", 1),
+    ("grounder", "keyword", "temperature", 0.0),
+])
+def test_invalid_parameters_raise_naming_the_parameter(kind: str, name: str, param: str, value) -> None:
+    with pytest.raises(ValueError, match=param):
+        registry.build(kind, name, **{param: value})
+
+
+def test_unknown_parameter_raises() -> None:
+    with pytest.raises(ValueError, match="bogus"):
+        registry.build("detector", "oracle", bogus=1)
+
+
+def test_registry_builds_protocol_instances() -> None:
+    assert isinstance(registry.build("detector", "hsv"), Detector)
+    assert isinstance(registry.build("embedder", "hsv"), Embedder)
+    assert isinstance(registry.build("grounder", "keyword"), Grounder)
+
+
+# --- appearance and grounding ---------------------------------------------------------------------------
+
+def test_hsv_embedding_same_person_two_viewpoints_is_closer_than_another_person() -> None:
+    embedder = HSVEmbedder()
+    a = SyntheticPerson(3.0, 0.5, "blue", "black")
+    other = SyntheticPerson(-2.5, -1.0, "purple", "grey")
+    first = render(SyntheticScene(people=(a, other), shading={1000: 1.0, 1001: 0.9}))
+    moved = dataclasses.replace(a, x=0.5, y=4.0, yaw=2.0)
+    second = render(SyntheticScene(people=(moved,), shading={1000: 0.8}))
+    e1 = {d.extra["seg_id"]: d for d in embedder.embed(first, OracleDetector().detect(first))}
+    e2 = embedder.embed(second, OracleDetector().detect(second))[0]
+    assert e2.view == "left" and e1[1000].view == "front"
+    same = float(e1[1000].embedding @ e2.embedding)
+    different = float(e1[1001].embedding @ e2.embedding)
+    assert same > different + 0.2
+    assert np.linalg.norm(e2.embedding) == pytest.approx(1.0, abs=1e-5)
+
+
+def test_hsv_embedding_raises_for_missing_image() -> None:
+    obs = render(_scene(SyntheticPerson(3.0, 0.0)))
+    dets = OracleDetector().detect(obs)
+    with pytest.raises(PerceptionInputError, match="front"):
+        HSVEmbedder().embed(dataclasses.replace(obs, images={}), dets)
+
+
+@pytest.mark.parametrize("text,expected", [
+    ("Follow the person in the red shirt and black trousers", ("red", "black", False)),
+    ("Track the man wearing a shirt that is red and pants that are black", ("red", "black", False)),
+    ("Chase whoever has blue jeans, a yellow t-shirt and a red cap", ("yellow", "blue", True)),
+    ("Stay behind the one dressed in green and gray", ("green", "grey", False)),
+    ("Follow the first person in your line of sight", (None, None, False)),
+])
+def test_parse_instruction(text: str, expected) -> None:
+    attrs = parse_instruction(text)
+    assert (attrs.upper, attrs.lower, attrs.hat) == expected
+
+
+@pytest.mark.parametrize("factory", DETECTORS)
+def test_keyword_grounder_picks_described_person_among_distractors(factory) -> None:
+    people = (SyntheticPerson(3.0, 0.8, "red", "black"), SyntheticPerson(3.5, -1.0, "black", "red"),
+              SyntheticPerson(-3.0, 1.0, "green", "blue"), SyntheticPerson(1.0, 3.0, "red", "blue"))
+    obs = render(SyntheticScene(people=people), noise=2.0)
+    dets = factory().detect(obs)
+    assert len(dets) == 4
+    grounder = KeywordGrounder()
+    for text, want in [("Follow the person in the red shirt and black trousers", (3.0, 0.8)),
+                       ("Pursue the man in black top and red pants", (3.5, -1.0)),
+                       ("Go after whoever wears blue jeans and a green jacket", (-3.0, 1.0))]:
+        scores = grounder.score(text, obs, dets)
+        best = dets[int(np.argmax(scores))]
+        assert np.linalg.norm(best.floor_xy - want) < 0.5, text
+    neutral = grounder.score("Follow the first person in your line of sight", obs, dets)
+    assert np.allclose(neutral, neutral[0])
+
+
+def test_keyword_grounder_scores_robots_zero() -> None:
+    obs = render(_scene(SyntheticPerson(3.0, 0.0, "red", "black"), robots=(SyntheticRobot(-2.0, 0.0),)))
+    dets = OracleDetector().detect(obs)
+    scores = KeywordGrounder().score("Follow the red shirt", obs, dets)
+    assert scores[[d.label == "robot" for d in dets].index(True)] == 0.0
+    assert scores.max() > 0.3
