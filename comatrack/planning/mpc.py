@@ -1,0 +1,580 @@
+"""The ``mpc`` safety filter: a minimally invasive MPC over the waypoint horizon (casadi model, OSQP QP).
+
+Problem (one sequential-QP iterate, built once, parameters updated per call)::
+
+    min  sum_k (u_k - u^p_k)' W_u (u_k - u^p_k) + w_p |p_k - p^p_k|^2 + w_th (th_k - th^p_k)^2
+         + sum_j rho_1 s_j + rho_2 s_j^2
+    s.t. x_{k+1} = f(xb_k, ub_k) + A_k (x_k - xb_k) + B_k (u_k - ub_k),  x_0 = 0        (dynamics)
+         |u_k| <= MAX_SPEED,  |u_k - u_{k-1}| <= MAX_ACCEL * dt,  u_{-1} = current velocity
+         g_j(xb) + n_j' (p_k - pb_k) + s_j >= R_j,  s_j >= 0                            (keep-out)
+
+``u^p``/``p^p``/``th^p`` are the proposal converted by the exact inverse kinematics; ``(xb, ub)`` the
+linearisation point: the proposal projected onto the speed/acceleration limits (then the previous QP
+iterate). ``f`` is :func:`~comatrack.planning.kinematics.casadi_step`; ``A_k, B_k`` and the keep-out
+normals ``n_j = dg_j/dp`` come from casadi Jacobians of the same symbols. Keep-out rows, per step ``k``:
+the opponent's predicted centre ``c + v t_k`` with radius ``r_opp + ROBOT_RADIUS + margin`` inflated by
+``covariance_scale`` times the standard deviation of the predicted position (largest eigenvalue), and
+the ``n_obstacle_points`` lidar points nearest the reference pose with radius ``ROBOT_RADIUS + margin``.
+A tangent half-space excludes the whole disc, so the linearised keep-out is conservative.
+
+After each QP the velocities are rolled out through the nonlinear model; the plan is certified only if
+the QP solved, the largest slack is at most ``max_slack`` and the rollout keeps every keep-out radius
+(all obstacle points, not just the selected ones) within ``clearance_tolerance``. Otherwise the problem
+is re-linearised at the iterate (up to ``sqp_iterations``), and then the fallback chain runs: the previous
+certified plan shifted by one control step if it is still clear, else a brake; both with ``success=False``.
+``certify`` never raises.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from comatrack.contract import (
+    CONTROL_DT, MAX_ACCEL, MAX_SPEED, N_WAYPOINTS, ROBOT_RADIUS, WAYPOINT_DT, CertifiedPlan, Obstacles,
+    OpponentBelief, RobotState,
+)
+from comatrack.planning import _checks
+from comatrack.planning.kinematics import (
+    brake_velocities, casadi_step, rollout, shift_velocities, unwrap_headings, waypoints_to_velocities,
+)
+from comatrack.registry import register
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Parameters of the MPC safety filter (units: m, s, rad)."""
+
+    horizon: int = N_WAYPOINTS
+    """Number of plan intervals ``H``."""
+    dt: float = WAYPOINT_DT
+    """Interval length (s)."""
+    replan_dt: float = CONTROL_DT
+    """Time between two ``certify`` calls (s); the fallback shifts the previous plan by this."""
+    max_speed: tuple[float, float, float] = MAX_SPEED
+    """Body-velocity bounds ``(vx, vy, wz)``."""
+    max_accel: tuple[float, float, float] = MAX_ACCEL
+    """Acceleration bounds; consecutive intervals differ by at most ``max_accel * dt``."""
+    robot_radius: float = ROBOT_RADIUS
+    """Radius of our own footprint disc (m)."""
+    margin: float = 0.05
+    """Extra clearance added to every keep-out radius (m)."""
+    covariance_scale: float = 1.0
+    """Opponent radius inflation per standard deviation of its predicted position (m/m)."""
+    max_inflation: float = 0.5
+    """Cap on that inflation (m)."""
+    n_obstacle_points: int = 4
+    """Lidar points constrained per step (the nearest to the reference pose)."""
+    obstacle_range: float = 3.0
+    """Points farther than this from a reference pose are ignored (m)."""
+    weight_velocity: tuple[float, float, float] = (1.0, 1.0, 0.1)
+    """``W_u`` diagonal: cost of changing the proposed velocities."""
+    weight_position: float = 1.0
+    """``w_p``: cost of leaving the proposed waypoint positions (1/m^2)."""
+    weight_heading: float = 0.1
+    """``w_th``: cost of leaving the proposed headings (1/rad^2)."""
+    slack_linear: float = 1000.0
+    """``rho_1``: L1 (exact) keep-out slack penalty (1/m)."""
+    slack_quadratic: float = 100.0
+    """``rho_2``: L2 slack penalty (1/m^2); > 0 keeps the QP strictly convex."""
+    max_slack: float = 0.01
+    """Largest slack (m) still certified; above it the fallback runs."""
+    clearance_tolerance: float = 1e-3
+    """Allowed violation of a keep-out radius by the nonlinear rollout (m)."""
+    sqp_iterations: int = 4
+    """Most QP solves per call, each re-linearised at the last iterate; the certified iterate of least
+    tracking cost is kept."""
+    sqp_tolerance: float = 1e-3
+    """Stop iterating when the iterate moves the velocities by less than this (max abs, m/s or rad/s)."""
+    eps_abs: float = 1e-6
+    """OSQP absolute tolerance."""
+    eps_rel: float = 1e-6
+    """OSQP relative tolerance."""
+    max_iter: int = 4000
+    """OSQP iteration cap."""
+    polish: bool = True
+    """OSQP solution polishing (active-set refinement)."""
+
+    def __post_init__(self) -> None:
+        for name in ("horizon", "n_obstacle_points", "sqp_iterations", "max_iter"):
+            _checks.positive_int(name, getattr(self, name))
+        for name in ("dt", "robot_radius", "obstacle_range", "slack_linear", "slack_quadratic", "eps_abs", "sqp_tolerance",
+                     "weight_position", "weight_heading"):
+            _checks.positive(name, getattr(self, name))
+        for name in ("replan_dt", "margin", "covariance_scale", "max_inflation", "max_slack",
+                     "clearance_tolerance", "eps_rel"):
+            _checks.non_negative(name, getattr(self, name))
+        if self.replan_dt > self.dt:
+            raise ValueError(f"replan_dt must be <= dt ({self.dt}), got {self.replan_dt}")
+        _checks.positive_vector("max_speed", self.max_speed, 3)
+        _checks.positive_vector("max_accel", self.max_accel, 3)
+        _checks.positive_vector("weight_velocity", self.weight_velocity, 3)
+
+
+@dataclass(frozen=True)
+class Linearization:
+    """One instance of the QP: everything that changes between calls.
+
+    ``u_prop`` (H, 3) proposed velocities, ``x_prop`` (H, 3) proposed poses (heading unwrapped);
+    ``x_bar`` (H+1, 3) / ``u_bar`` (H, 3) the linearisation point (``x_bar[0] = 0``); ``v0`` (3,) the
+    current velocity (clipped to the bounds). Keep-out rows ``j`` (R = H * (1 + n_obstacle_points)):
+    ``row_step`` (R,) the step ``k`` in 1..H they constrain, ``centres`` (R, 2) m, ``radii`` (R,) m,
+    ``active`` (R,) bool (inactive rows are unconstrained).
+    """
+
+    u_prop: np.ndarray
+    x_prop: np.ndarray
+    x_bar: np.ndarray
+    u_bar: np.ndarray
+    v0: np.ndarray
+    row_step: np.ndarray
+    centres: np.ndarray
+    radii: np.ndarray
+    active: np.ndarray
+
+
+@dataclass(frozen=True)
+class QPSolution:
+    """OSQP's answer: ``u`` (H, 3), ``x`` (H, 3) linearised poses, ``slack`` (R,), OSQP status string,
+    solve time (s, OSQP's own ``solve_time`` plus polish)."""
+
+    u: np.ndarray
+    x: np.ndarray
+    slack: np.ndarray
+    status: str
+    solve_time: float
+
+
+def keepout_function() -> ca.Function:
+    """casadi Function ``keepout(p (2,), c (2,)) -> (g, dg/dp (1, 2))`` with ``g = |p - c|`` (m)."""
+    p = ca.SX.sym("p", 2)
+    c = ca.SX.sym("c", 2)
+    g = ca.norm_2(p - c)
+    return ca.Function("keepout", [p, c], [g, ca.jacobian(g, p)], ["p", "c"], ["g", "dg_dp"])
+
+
+def predicted_opponent(opponent: OpponentBelief, times: np.ndarray, config: MPCConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Constant-velocity prediction: centres (K, 2) at ``times`` (K,) s and keep-out radii (K,) m.
+
+    The radius is ``opponent.radius + robot_radius + margin + min(covariance_scale * std, max_inflation)``
+    with ``std`` the square root of the largest eigenvalue of the predicted position covariance
+    ``S_pp + t (S_pv + S_vp) + t^2 S_vv`` (a (2, 2) covariance is read as position-only).
+    """
+    t = np.asarray(times, dtype=float).reshape(-1)
+    centres = np.asarray(opponent.position, float)[None, :2] + t[:, None] * np.asarray(opponent.velocity, float)[None, :2]
+    cov = np.asarray(opponent.covariance, dtype=float)
+    if cov.shape == (4, 4):
+        pp, pv, vv = cov[:2, :2], cov[:2, 2:], cov[2:, 2:]
+        pv = pv + cov[2:, :2]
+    else:
+        pp, pv, vv = cov.reshape(2, 2), np.zeros((2, 2)), np.zeros((2, 2))
+    sigma = pp[None] + t[:, None, None] * pv[None] + (t * t)[:, None, None] * vv[None]
+    a, d = sigma[:, 0, 0], sigma[:, 1, 1]
+    b = 0.5 * (sigma[:, 0, 1] + sigma[:, 1, 0])
+    largest = 0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b)  # closed-form eigenvalue of a 2x2
+    inflation = np.minimum(config.covariance_scale * np.sqrt(np.maximum(largest, 0.0)), config.max_inflation)
+    return centres, inflation + float(opponent.radius) + config.robot_radius + config.margin
+
+
+def keepout_targets(obstacles: Obstacles, config: MPCConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every keep-out disc the plan must respect, for the clearance check.
+
+    Returns ``steps`` (K,) in 1..H, ``centres`` (K, 2) m, ``radii`` (K,) m: the opponent's predicted discs
+    and each obstacle point within ``obstacle_range`` of the origin plus the distance the plan can travel.
+    """
+    H = config.horizon
+    steps_all = np.arange(1, H + 1)
+    steps, centres, radii = [], [], []
+    if obstacles.opponent is not None:
+        c, r = predicted_opponent(obstacles.opponent, steps_all * config.dt, config)
+        steps.append(steps_all)
+        centres.append(c)
+        radii.append(r)
+    points = _finite_points(obstacles.points)
+    reach = config.obstacle_range + H * config.dt * max(config.max_speed[:2])
+    points = points[np.linalg.norm(points, axis=1) <= reach]
+    if len(points):
+        steps.append(np.repeat(steps_all, len(points)))
+        centres.append(np.tile(points, (H, 1)))
+        radii.append(np.full(H * len(points), config.robot_radius + config.margin))
+    if not steps:
+        return np.zeros(0, int), np.zeros((0, 2)), np.zeros(0)
+    return np.concatenate(steps), np.vstack(centres), np.concatenate(radii)
+
+
+def clearance(poses: np.ndarray, steps: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """Signed clearance (K,) m of the poses (H, 3) to keep-out discs: ``|p_k - c| - r`` (< 0 is a violation)."""
+    if len(steps) == 0:
+        return np.zeros(0)
+    return np.linalg.norm(poses[steps - 1, :2] - centres, axis=1) - radii
+
+
+def _finite_points(points: np.ndarray | None) -> np.ndarray:
+    if points is None:
+        return np.zeros((0, 2))
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    return pts[np.all(np.isfinite(pts), axis=1)]
+
+
+def project_velocities(u: np.ndarray, v0: np.ndarray, config: MPCConfig) -> np.ndarray:
+    """Clip a velocity plan (H, 3) in sequence onto the speed and acceleration bounds, starting from ``v0``."""
+    vmax = config.max_speed
+    dv = [a * config.dt for a in config.max_accel]
+    rows = []
+    prev = [float(v) for v in v0]
+    for step in np.asarray(u, dtype=float).tolist():
+        prev = [max(-vm, min(vm, max(p - d, min(p + d, x)))) for x, p, d, vm in zip(step, prev, dv, vmax)]
+        rows.append(prev)
+    return np.array(rows).reshape(-1, 3)
+
+
+def plan_cost(u: np.ndarray, poses: np.ndarray, lin: Linearization, config: MPCConfig) -> float:
+    """The QP's tracking cost (without slack terms) of velocities (H, 3) reaching poses (H, 3)."""
+    du = (u - lin.u_prop) ** 2 @ np.asarray(config.weight_velocity)
+    dp = np.sum((poses[:, :2] - lin.x_prop[:, :2]) ** 2, axis=1)
+    dth = (unwrap_headings(poses) - lin.x_prop[:, 2]) ** 2
+    return float(np.sum(du) + config.weight_position * np.sum(dp) + config.weight_heading * np.sum(dth))
+
+
+@register("safety", "mpc")
+class MPCSafetyFilter:
+    """Minimally invasive MPC safety filter; see the module docstring for the problem.
+
+    ``certify(waypoints (H, 3), state, obstacles) -> CertifiedPlan``. ``last_info`` holds the last call's
+    diagnostics (iterations, OSQP status, solve time, fallback reason); ``stats`` counts calls and fallbacks.
+    """
+
+    def __init__(self, config: MPCConfig | None = None) -> None:
+        self.config = config or MPCConfig()
+        cfg = self.config
+        H, M = cfg.horizon, cfg.n_obstacle_points
+        self.n_rows = H * (1 + M)
+        self._row_step = np.repeat(np.arange(1, H + 1), 1 + M)
+        self._build_qp()
+        self._previous: CertifiedPlan | None = None
+        self.last_info: dict = {}
+        self.stats = {"calls": 0, "qp": 0, "previous": 0, "brake": 0}
+
+    # ----------------------------------------------------------------------------------------------
+    # QP construction (once) and parameter update (per call)
+    # ----------------------------------------------------------------------------------------------
+    def _build_qp(self) -> None:
+        cfg = self.config
+        H, R = cfg.horizon, self.n_rows
+        nx = nu = 3 * H
+        self.n_var = nx + nu + R
+        self._ix = lambda k, i: 3 * (k - 1) + i  # state x_k (k = 1..H), component i
+        self._iu = lambda k, i: nx + 3 * k + i  # input u_k (k = 0..H-1)
+        self._is = lambda j: nx + nu + j
+        rows: list[int] = []
+        cols: list[int] = []
+        row = 0
+        # dynamics: x_{k+1} - A_k x_k - B_k u_k = d_k ; A/B entries are dense 3x3 blocks (fixed pattern)
+        self._dyn_row0 = row
+        for k in range(H):
+            for i in range(3):
+                rows.append(row + 3 * k + i), cols.append(self._ix(k + 1, i))
+        for k in range(1, H):
+            for i in range(3):
+                for j in range(3):
+                    rows.append(row + 3 * k + i), cols.append(self._ix(k, j))
+        for k in range(H):
+            for i in range(3):
+                for j in range(3):
+                    rows.append(row + 3 * k + i), cols.append(self._iu(k, j))
+        row += 3 * H
+        # keep-out: n_j . p_k + s_j >= rhs ; the constrained step of each row is fixed: row j -> step j // (1+M) + 1
+        self._ko_row0 = row
+        for j in range(R):
+            k = int(self._row_step[j])
+            rows += [row + j, row + j, row + j]
+            cols += [self._ix(k, 0), self._ix(k, 1), self._is(j)]
+        row += R
+        # speed bounds on u, acceleration bounds on u_k - u_{k-1}
+        self._box_row0 = row
+        for k in range(H):
+            for i in range(3):
+                rows.append(row + 3 * k + i), cols.append(self._iu(k, i))
+        row += 3 * H
+        self._acc_row0 = row
+        for k in range(H):
+            for i in range(3):
+                rows.append(row + 3 * k + i), cols.append(self._iu(k, i))
+                if k:
+                    rows.append(row + 3 * k + i), cols.append(self._iu(k - 1, i))
+        row += 3 * H
+        self._slack_row0 = row
+        for j in range(R):
+            rows.append(row + j), cols.append(self._is(j))
+        row += R
+        self.n_con = row
+        entries = np.array(rows) * self.n_var + np.array(cols)
+        if len(np.unique(entries)) != len(entries):
+            raise RuntimeError("duplicate entries in the QP pattern")  # a bug in this builder, not an input
+        pattern = sp.csc_matrix((np.ones(len(rows)), (rows, cols)), shape=(self.n_con, self.n_var))
+        pattern.sort_indices()
+        # position of each entry (in build order) inside the CSC data array
+        order = np.lexsort((np.array(rows), np.array(cols)))
+        self._entry_pos = np.empty(len(rows), dtype=int)
+        self._entry_pos[order] = np.arange(len(rows))
+        self._A_pattern = pattern
+        # cost: 0.5 z'Pz + q'z with P diagonal
+        wu = np.tile(np.asarray(cfg.weight_velocity, float), H)
+        wx = np.tile([cfg.weight_position, cfg.weight_position, cfg.weight_heading], H)
+        self._p_diag = 2.0 * np.concatenate([wx, wu, np.full(R, cfg.slack_quadratic)])
+        P = sp.diags(self._p_diag, format="csc")
+        self._qp_data = self._qp_data_function()
+        self._constant_bounds()
+        lin = self._nominal()
+        q, A_data, lo, hi = self._parameters(lin)
+        self._solver = osqp.OSQP()
+        self._solver.setup(
+            P, q, sp.csc_matrix((A_data, pattern.indices, pattern.indptr), shape=pattern.shape), lo, hi,
+            verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
+            polishing=cfg.polish, warm_starting=True,
+        )
+
+    def _nominal(self) -> Linearization:
+        H, R = self.config.horizon, self.n_rows
+        return Linearization(np.zeros((H, 3)), np.zeros((H, 3)), np.zeros((H + 1, 3)), np.zeros((H, 3)),
+                             np.zeros(3), self._row_step.copy(), np.full((R, 2), 1e3), np.zeros(R),
+                             np.zeros(R, dtype=bool))
+
+    def _qp_data_function(self) -> ca.Function:
+        """casadi Function ``theta -> (A data in CSC order, dynamics offsets d (3H), keep-out rhs (R))``.
+
+        ``theta`` packs ``x_bar[1:]`` (3H), ``u_bar`` (3H), keep-out centres (2R), radii (R) and the
+        active mask (R). ``A_k, B_k`` are casadi Jacobians of :func:`casadi_step`, the keep-out normals
+        Jacobians of :func:`keepout_function`; inactive rows get zero normals (if_else, no NaN leaks).
+        """
+        cfg = self.config
+        H, R = cfg.horizon, self.n_rows
+        step, keepout = casadi_step(cfg.dt), keepout_function()
+        theta = ca.SX.sym("theta", 6 * H + 4 * R)
+        xb = ca.reshape(theta[:3 * H], 3, H)
+        ub = ca.reshape(theta[3 * H:6 * H], 3, H)
+        centres = ca.reshape(theta[6 * H:6 * H + 2 * R], 2, R)
+        radii = theta[6 * H + 2 * R:6 * H + 3 * R]
+        active = theta[6 * H + 3 * R:]
+        xs, us = ca.SX.sym("x", 3), ca.SX.sym("u", 3)
+        nxt = step(xs, us)
+        jac = ca.Function("step_jacobians", [xs, us], [nxt, ca.jacobian(nxt, xs), ca.jacobian(nxt, us)])
+        g_fun = keepout
+        a_blocks, b_blocks, offsets = [], [], []
+        for k in range(H):
+            x_prev = ca.DM.zeros(3) if k == 0 else xb[:, k - 1]
+            f, ja, jb = jac(x_prev, ub[:, k])
+            offsets.append(f - ca.mtimes(ja, x_prev) - ca.mtimes(jb, ub[:, k]))
+            if k:
+                a_blocks += [-ja[i, j] for i in range(3) for j in range(3)]
+            b_blocks += [-jb[i, j] for i in range(3) for j in range(3)]
+        ko_values, ko_rhs = [], []
+        for j in range(R):
+            k = int(self._row_step[j])
+            pb = xb[:2, k - 1]
+            g, dg = g_fun(pb, centres[:, j])
+            n0, n1 = ca.if_else(active[j], dg[0], 0), ca.if_else(active[j], dg[1], 0)
+            ko_values += [n0, n1, ca.SX(1.0)]
+            ko_rhs.append(ca.if_else(active[j], radii[j] - g + n0 * pb[0] + n1 * pb[1], 0))
+        ones = [ca.SX(1.0)] * (3 * H)
+        acc = [ca.SX(v) for v in self._acc_values(H)]
+        values = ones + a_blocks + b_blocks + ko_values + ones + acc + [ca.SX(1.0)] * R
+        csc = [None] * len(values)
+        for entry, position in enumerate(self._entry_pos):
+            csc[position] = values[entry]
+        return ca.Function("qp_data", [theta], [ca.vertcat(*csc), ca.vertcat(*offsets), ca.vertcat(*ko_rhs)])
+
+    def _parameters(self, lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``q``, A's data (CSC order), ``l``, ``u`` of the QP for one linearisation."""
+        H = self.config.horizon
+        theta = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), lin.centres.reshape(-1),
+                                lin.radii, lin.active.astype(float)])
+        A_data, d, ko_rhs = self._qp_data(theta)
+        lo, hi = self._lo.copy(), self._hi.copy()
+        d = np.asarray(d).reshape(-1)
+        lo[:3 * H] = hi[:3 * H] = d
+        lo[self._ko_row0:self._box_row0] = np.where(lin.active, np.asarray(ko_rhs).reshape(-1), -np.inf)
+        lo[self._acc_row0:self._acc_row0 + 3] += lin.v0
+        hi[self._acc_row0:self._acc_row0 + 3] += lin.v0
+        q = self._q.copy()
+        q[:3 * H] *= lin.x_prop.reshape(-1)
+        q[3 * H:6 * H] *= lin.u_prop.reshape(-1)
+        return q, np.asarray(A_data).reshape(-1), lo, hi
+
+    def _constant_bounds(self) -> None:
+        """Bounds and linear-cost factors that do not change between calls."""
+        cfg = self.config
+        H, R = cfg.horizon, self.n_rows
+        vmax = np.tile(np.asarray(cfg.max_speed, float), H)
+        dv = np.tile(np.asarray(cfg.max_accel, float) * cfg.dt, H)
+        self._lo = np.concatenate([np.zeros(3 * H), np.full(R, -np.inf), -vmax, -dv, np.zeros(R)])
+        self._hi = np.concatenate([np.zeros(3 * H), np.full(R, np.inf), vmax, dv, np.full(R, np.inf)])
+        wu = np.asarray(cfg.weight_velocity, float)
+        wx = np.array([cfg.weight_position, cfg.weight_position, cfg.weight_heading])
+        self._q = np.concatenate([np.tile(-2.0 * wx, H), np.tile(-2.0 * wu, H), np.full(R, cfg.slack_linear)])
+
+    @staticmethod
+    def _acc_values(H: int) -> list[float]:
+        vals: list[float] = []
+        for k in range(H):
+            for _ in range(3):
+                vals += [1.0] if k == 0 else [1.0, -1.0]
+        return vals
+
+    # ----------------------------------------------------------------------------------------------
+    def linearize(self, waypoints: np.ndarray, state: RobotState, obstacles: Obstacles,
+                  u_bar: np.ndarray | None = None) -> Linearization:
+        """The QP instance for a proposal (H, 3) at the linearisation point ``u_bar`` (H, 3)
+        (default: the proposal projected onto the speed/acceleration bounds)."""
+        cfg = self.config
+        H, M = cfg.horizon, cfg.n_obstacle_points
+        w = np.asarray(waypoints, dtype=float).reshape(H, 3)
+        v0 = np.asarray(state.velocity, dtype=float).reshape(3)
+        v0 = np.clip(v0, -np.asarray(cfg.max_speed), np.asarray(cfg.max_speed))
+        u_prop = waypoints_to_velocities(w, cfg.dt)
+        x_prop = np.column_stack([w[:, :2], unwrap_headings(w)])
+        if u_bar is None:
+            u_bar = project_velocities(u_prop, v0, cfg)
+        x_bar = np.vstack([np.zeros(3), rollout(u_bar, cfg.dt, wrap=False)])
+        R = self.n_rows
+        centres = np.zeros((R, 2))
+        radii = np.zeros(R)
+        active = np.zeros(R, dtype=bool)
+        base = np.arange(H) * (1 + M)
+        if obstacles.opponent is not None:
+            c, r = predicted_opponent(obstacles.opponent, np.arange(1, H + 1) * cfg.dt, cfg)
+            centres[base], radii[base], active[base] = c, r, True
+        points = _finite_points(obstacles.points)
+        if len(points):
+            dist = np.linalg.norm(points[None, :, :] - x_bar[1:, None, :2], axis=2)  # (H, P)
+            n = min(M, len(points))
+            nearest = np.argsort(dist, axis=1)[:, :n]  # nearest first, so in-range ones form a prefix
+            keep = np.take_along_axis(dist, nearest, axis=1) <= cfg.obstacle_range
+            rows = (base[:, None] + 1 + np.arange(n)[None, :])[keep]
+            centres[rows], radii[rows], active[rows] = points[nearest[keep]], cfg.robot_radius + cfg.margin, True
+        # a reference pose on a centre has no normal: nudge it toward the robot's start (or backwards)
+        pb = x_bar[self._row_step, :2]
+        gap = pb - centres
+        bad = active & (np.linalg.norm(gap, axis=1) < 1e-6)
+        if np.any(bad):
+            away = -centres[bad]
+            norm = np.linalg.norm(away, axis=1, keepdims=True)
+            away = np.where(norm > 1e-6, away / np.maximum(norm, 1e-12), np.array([[-1.0, 0.0]]))
+            centres = centres.copy()
+            centres[bad] -= 1e-4 * away
+        return Linearization(u_prop, x_prop, x_bar, u_bar, v0, self._row_step.copy(), centres, radii, active)
+
+    def solve_qp(self, lin: Linearization) -> QPSolution:
+        """Update the QP's parameters to ``lin``, warm-start from the linearisation point, solve with OSQP."""
+        H = self.config.horizon
+        q, A_data, lo, hi = self._parameters(lin)
+        self._solver.update(q=q, l=lo, u=hi, Ax=A_data)
+        guess = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), np.zeros(self.n_rows)])
+        self._solver.warm_start(x=guess)
+        result = self._solver.solve()
+        z = np.asarray(result.x, dtype=float)
+        status = str(result.info.status)
+        if z.shape != (self.n_var,) or not np.all(np.isfinite(z)):
+            z = np.full(self.n_var, np.nan)
+        return QPSolution(
+            u=z[3 * H:6 * H].reshape(H, 3), x=z[:3 * H].reshape(H, 3), slack=z[6 * H:], status=status,
+            solve_time=float(result.info.solve_time) + float(result.info.polish_time),
+        )
+
+    # ----------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the previous certified plan (call at episode start)."""
+        self._previous = None
+        self.last_info = {}
+
+    def certify(self, waypoints: np.ndarray, state: RobotState, obstacles: Obstacles) -> CertifiedPlan:
+        """Certified velocity plan for a proposal (H, 3); never raises (fallback on any failure)."""
+        self.stats["calls"] += 1
+        start = time.perf_counter()
+        try:
+            plan, info = self._certify(waypoints, state, obstacles)
+        except Exception as error:  # noqa: BLE001 - the filter must never raise inside an episode
+            plan, info = None, {"reason": f"{type(error).__name__}: {error}", "iterations": 0}
+        if plan is None:
+            plan = self._fallback(state, obstacles, waypoints)
+            info.setdefault("reason", "unknown")
+        self.stats[plan.source] = self.stats.get(plan.source, 0) + 1
+        info.update(source=plan.source, success=plan.success, wall_time=time.perf_counter() - start)
+        self.last_info = info
+        self._previous = plan
+        return plan
+
+    def _certify(self, waypoints: np.ndarray, state: RobotState, obstacles: Obstacles) -> tuple[CertifiedPlan | None, dict]:
+        cfg = self.config
+        w = np.asarray(waypoints, dtype=float)
+        if w.shape != (cfg.horizon, 3) or not np.all(np.isfinite(w)):
+            return None, {"reason": f"proposal must be finite with shape ({cfg.horizon}, 3), got {w.shape}", "iterations": 0}
+        if not np.all(np.isfinite(np.asarray(state.velocity, dtype=float))):
+            return None, {"reason": "robot velocity is not finite", "iterations": 0}
+        opp = obstacles.opponent
+        if opp is not None and not (np.all(np.isfinite(opp.position)) and np.all(np.isfinite(opp.velocity))
+                                    and np.all(np.isfinite(opp.covariance))):
+            return None, {"reason": "opponent belief is not finite", "iterations": 0}
+        steps, centres, radii = keepout_targets(obstacles, cfg)
+        u_bar = None
+        best: CertifiedPlan | None = None
+        best_cost = np.inf
+        info: dict = {"iterations": 0, "solve_time": 0.0}
+        for iteration in range(cfg.sqp_iterations):
+            lin = self.linearize(w, state, obstacles, u_bar)
+            sol = self.solve_qp(lin)
+            info.update(iterations=iteration + 1, status=sol.status, solve_time=info["solve_time"] + sol.solve_time)
+            if sol.status not in ("solved", "solved inaccurate") or not np.all(np.isfinite(sol.u)):
+                info["reason"] = f"OSQP status {sol.status!r}"
+                break
+            slack = float(np.max(sol.slack, initial=0.0))
+            if slack > cfg.max_slack:
+                info["reason"] = f"keep-out slack {slack:.3f} m > max_slack"
+                break
+            u = project_velocities(sol.u, lin.v0, cfg)  # removes solver-tolerance excursions only
+            poses = rollout(u, cfg.dt)
+            worst = float(np.min(clearance(poses, steps, centres, radii), initial=np.inf))
+            if worst >= -(max(slack, 0.0) + cfg.clearance_tolerance):
+                cost = plan_cost(u, poses, lin, cfg)
+                if best is None or cost < best_cost:
+                    best, best_cost = CertifiedPlan(u, poses, True, float(np.linalg.norm(u - lin.u_prop)),
+                                                    max(slack, 0.0), "qp"), cost
+                    info.update(clearance=worst, cost=cost, best_iteration=iteration + 1)
+            else:
+                info["reason"] = f"rollout violates a keep-out radius by {-worst:.4f} m"
+            if np.max(np.abs(u - lin.u_bar)) <= cfg.sqp_tolerance:
+                break  # converged: the linearisation point reproduces itself
+            u_bar = u
+        if best is not None:
+            info.pop("reason", None)
+        return best, info
+
+    def _fallback(self, state: RobotState, obstacles: Obstacles, waypoints: np.ndarray) -> CertifiedPlan:
+        """The previous certified plan shifted by ``replan_dt`` if it is still clear, else a brake."""
+        cfg = self.config
+        v0 = np.nan_to_num(np.asarray(state.velocity, dtype=float).reshape(3), nan=0.0, posinf=0.0, neginf=0.0)
+        v0 = np.clip(v0, -np.asarray(cfg.max_speed), np.asarray(cfg.max_speed))
+        try:
+            proposal = waypoints_to_velocities(np.asarray(waypoints, dtype=float).reshape(cfg.horizon, 3), cfg.dt)
+            proposal = np.nan_to_num(proposal, nan=0.0, posinf=0.0, neginf=0.0)
+        except Exception:  # noqa: BLE001
+            proposal = np.zeros((cfg.horizon, 3))
+        try:
+            steps, centres, radii = keepout_targets(obstacles, cfg)
+        except Exception:  # noqa: BLE001
+            steps = None
+        if self._previous is not None and steps is not None:
+            u = shift_velocities(self._previous.velocities, cfg.replan_dt, cfg.dt, cfg.max_accel)
+            dv = np.asarray(cfg.max_accel) * cfg.dt
+            steps_ok = np.all(np.abs(np.diff(np.vstack([v0, u]), axis=0)) <= dv + 1e-9)
+            poses = rollout(u, cfg.dt)
+            if steps_ok and np.all(np.isfinite(poses)) and np.min(
+                    clearance(poses, steps, centres, radii), initial=np.inf) >= -cfg.clearance_tolerance:
+                return CertifiedPlan(u, poses, False, float(np.linalg.norm(u - proposal)), 0.0, "previous")
+        u = brake_velocities(v0, cfg.horizon, cfg.dt, cfg.max_accel)
+        return CertifiedPlan(u, rollout(u, cfg.dt), False, float(np.linalg.norm(u - proposal)), 0.0, "brake")
