@@ -1,0 +1,314 @@
+"""The tracking simulation: a scene, people, robot dogs, sensors and the metric step record.
+
+:class:`TrackingSim` is the engine under the gymnasium and PettingZoo environments. It runs at
+``CONTROL_DT`` per step; robots integrate in ``substeps`` kinematic sub-steps. Per step: robots move
+(actions in [-1, 1]^3), then people walk, then sensors and the metric record are read.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+
+from comatrack.contract import CONTROL_DT, SEG_BACKGROUND, VIEWS
+from comatrack.geometry import relative_pose, rotation, world_to_body, wrap_angle
+from comatrack.sim.episodes import Episode, PersonSpec
+from comatrack.sim.metrics import StepRecord
+from comatrack.sim.people import PERSON_RADIUS, Walker
+from comatrack.sim.robot import RobotBase
+from comatrack.sim.scene import Scene, generate_scene
+from comatrack.sim.sensors import (CameraConfig, LidarConfig, camera_infos, lidar_rays, projection_matrix,
+                                   view_matrix)
+from comatrack.sim.world import World
+
+TRACKER, OPPONENT = "tracker", "opponent"
+ROBOT_COLOURS = {TRACKER: (0.85, 0.85, 0.88), OPPONENT: (0.95, 0.45, 0.05)}
+SENSOR_MODES = ("all", "lidar", "none")
+METRIC_SOURCES = ("segmentation", "analytic")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulation options.
+
+    ``sensors``: "all" renders the four RGB views and casts the lidar; "lidar" only casts the lidar;
+    "none" is the state-only mode (no rendering, no rays). ``metric_source``: "segmentation" counts the
+    target's pixels in a rendered front-camera mask (EVT-Bench's rule); "analytic" estimates the share
+    from the target's projected silhouette and a few occlusion rays (for state-only runs).
+    ``odometry_noise``: std of the multiplicative noise on each step's odometry increment.
+    """
+
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    sensors: str = "all"
+    observe_segmentation: bool = False
+    metric_source: str = "segmentation"
+    substeps: int = 4
+    odometry_noise: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.sensors not in SENSOR_MODES:
+            raise ValueError(f"sensors={self.sensors!r} is not one of {SENSOR_MODES}")
+        if self.metric_source not in METRIC_SOURCES:
+            raise ValueError(f"metric_source={self.metric_source!r} is not one of {METRIC_SOURCES}")
+        if self.substeps < 1:
+            raise ValueError(f"substeps={self.substeps} must be at least 1")
+        if self.odometry_noise < 0:
+            raise ValueError(f"odometry_noise={self.odometry_noise} must be non-negative")
+
+
+@lru_cache(maxsize=16)
+def _scene(seed: int, params) -> Scene:
+    return generate_scene(seed, params)
+
+
+class TrackingSim:
+    """Runs one episode at a time; call :meth:`load` to start an episode."""
+
+    def __init__(self, config: SimConfig | None = None) -> None:
+        self.config = config or SimConfig()
+        self.world = World()
+        self.cameras = camera_infos(self.config.camera)
+        self._projection = projection_matrix(self.config.camera)
+        self.episode: Episode | None = None
+        self.scene: Scene | None = None
+        self.walkers: list[Walker] = []
+        self.robots: dict[str, RobotBase] = {}
+        self.step_count = 0
+        self.contacts: dict[str, set[str]] = {}
+        self.trails: dict[str, list[np.ndarray]] = {}
+        self.rng = np.random.default_rng(0)
+        self._odometry: dict[str, np.ndarray] = {}
+        self._people_free: np.ndarray | None = None
+        self._last_front: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
+
+    # -- episode set-up ---------------------------------------------------------------------------
+    def load(self, episode: Episode, seed: int | None = None) -> None:
+        """Build the episode's scene and place everyone at their start; ``seed`` drives all randomness."""
+        self.episode = episode
+        self.rng = np.random.default_rng([episode.seed if seed is None else int(seed), 0x7EAC])
+        self.scene = _scene(episode.scene_seed, episode.scene_params)
+        self.world.build_scene(self.scene)
+        self._people_free = self.scene.free_mask(PERSON_RADIUS + 0.05)
+        specs = [episode.target, *episode.distractors]
+        seg_order = self.rng.permutation(len(specs))
+        self.walkers = []
+        for i, spec in enumerate(specs):
+            name = "target" if i == 0 else f"person_{i}"
+            walker = self._walker(name, spec, loop=i > 0)
+            self.world.add_person(name, spec.appearance, int(seg_order[i]))
+            self.walkers.append(walker)
+        self.robots = {TRACKER: RobotBase(TRACKER, np.array(episode.tracker_start, dtype=float))}
+        if episode.opponent is not None:
+            self.robots[OPPONENT] = RobotBase(OPPONENT, np.array(episode.opponent.start, dtype=float))
+        for index, name in enumerate(self.robots):
+            self.world.add_robot(name, ROBOT_COLOURS[name], index)
+        self.step_count = 0
+        self.contacts = {name: set() for name in self.robots}
+        self._odometry = {name: np.zeros(3) for name in self.robots}
+        self.trails = {w.name: [w.position.copy()] for w in self.walkers}
+        self.trails.update({name: [r.pose[:2].copy()] for name, r in self.robots.items()})
+        self._last_front = {}
+        self._sync_world()
+
+    def _walker(self, name: str, spec: PersonSpec, loop: bool) -> Walker:
+        walker = Walker(name, spec.appearance, np.array(spec.start[:2], dtype=float), float(spec.start[2]),
+                        np.array(spec.route, dtype=float), float(spec.speed), spec.wait_steps, loop=loop)
+        if not walker.plan_leg(self.scene, self._people_free):
+            raise ValueError(f"episode {self.episode.episode_id}: {name}'s route is unreachable in its scene")
+        return walker
+
+    # -- stepping -------------------------------------------------------------------------------
+    @property
+    def target(self) -> Walker:
+        return self.walkers[0]
+
+    def step(self, actions: dict[str, np.ndarray]) -> None:
+        """Advance one control step: robots move under ``actions`` (robot name -> (3,) normalised), then people."""
+        for name, robot in self.robots.items():
+            action = np.asarray(actions.get(name, np.zeros(3)), dtype=float)
+            before = robot.pose.copy()
+            self.contacts[name] = robot.step(action, CONTROL_DT, self.config.substeps,
+                                             lambda xy, me=name: self._robot_contact(me, xy))
+            self._advance_odometry(name, before, robot.pose)
+        bodies = [(w.position, w.radius, w is self.target) for w in self.walkers]
+        bodies += [(r.pose[:2], r.radius, False) for r in self.robots.values()]
+        for i, walker in enumerate(self.walkers):
+            others = bodies[:i] + bodies[i + 1:]
+            walker.step(CONTROL_DT, self.scene, self._people_free, others)
+            bodies[i] = (walker.position, walker.radius, walker is self.target)
+        self.step_count += 1
+        for walker in self.walkers:
+            self.trails[walker.name].append(walker.position.copy())
+        for name, robot in self.robots.items():
+            self.trails[name].append(robot.pose[:2].copy())
+        self._last_front = {}
+        self._sync_world()
+
+    def _robot_contact(self, me: str, xy: np.ndarray) -> str | None:
+        radius = self.robots[me].radius
+        for walker in self.walkers:
+            if np.hypot(*(walker.position - xy)) < radius + walker.radius:
+                return "person"
+        for name, other in self.robots.items():
+            if name != me and np.hypot(*(other.pose[:2] - xy)) < radius + other.radius:
+                return "robot"
+        distances = np.abs(xy - self.scene._centers) - self.scene._halves
+        clearance = np.linalg.norm(np.maximum(distances, 0.0), axis=1) + np.minimum(distances.max(axis=1), 0.0)
+        nearest = int(np.argmin(clearance))
+        if clearance[nearest] < radius:
+            return "wall" if self.scene.blocks[nearest].kind == "wall" else "furniture"
+        return None
+
+    def _advance_odometry(self, name: str, before: np.ndarray, after: np.ndarray) -> None:
+        increment = relative_pose(after, before)
+        if self.config.odometry_noise > 0:
+            increment = increment * (1 + self.config.odometry_noise * self.rng.standard_normal(3))
+        odo = self._odometry[name]
+        xy = odo[:2] + rotation(float(odo[2])) @ increment[:2]
+        self._odometry[name] = np.array([xy[0], xy[1], wrap_angle(float(odo[2]) + float(increment[2]))])
+
+    def _sync_world(self) -> None:
+        for walker in self.walkers:
+            self.world.set_pose(walker.name, walker.position[0], walker.position[1], walker.yaw)
+        for name, robot in self.robots.items():
+            self.world.set_pose(name, *robot.pose)
+
+    # -- sensing --------------------------------------------------------------------------------
+    def render_views(self, robot: str, views: tuple[str, ...] = VIEWS, segmentation: bool = False
+                     ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """RGB images and (optionally) masks of ``views`` from ``robot``, its own body hidden."""
+        pose = self.robots[robot].pose
+        self.world.set_pose(robot, -100.0, -100.0, 0.0)
+        images, masks = {}, {}
+        cam = self.config.camera
+        try:
+            for view in views:
+                rgb, mask = self.world.render(view_matrix(pose, view, cam), self._projection, cam.width, cam.height,
+                                              segmentation)
+                images[view] = rgb
+                if mask is not None:
+                    masks[view] = mask
+        finally:
+            self.world.set_pose(robot, *pose)
+        return images, masks
+
+    def lidar(self, robot: str) -> np.ndarray:
+        """Ranges (rays,) in metres from the robot's centre; ``max_range`` where nothing is hit."""
+        lidar = self.config.lidar
+        starts, ends = lidar_rays(self.robots[robot].pose, lidar)
+        fractions, _ = self.world.ray_cast(starts, ends)
+        return (lidar.min_range + fractions * (lidar.max_range - lidar.min_range)).astype(np.float32)
+
+    def observe(self, robot: str) -> tuple[dict[str, np.ndarray | str], dict[str, np.ndarray]]:
+        """The robot's observation dict (see :meth:`comatrack.contract.Observation.from_dict`) and the
+        segmentation masks rendered with it (view -> mask; empty if none)."""
+        cfg = self.config
+        cam = cfg.camera
+        obs: dict[str, np.ndarray | str] = {}
+        masks: dict[str, np.ndarray] = {}
+        if cfg.sensors == "all":
+            images, masks = self.render_views(robot, segmentation=True)
+            obs["rgb"] = np.stack([images[v] for v in VIEWS])
+            self._last_front[robot] = (images["front"], masks["front"])
+        else:
+            obs["rgb"] = np.zeros((4, cam.height, cam.width, 3), dtype=np.uint8)
+        if cfg.sensors in ("all", "lidar"):
+            obs["lidar"] = self.lidar(robot)
+        else:
+            obs["lidar"] = np.full(cfg.lidar.rays, cfg.lidar.max_range, dtype=np.float32)
+        obs["lidar_angles"] = cfg.lidar.angles.astype(np.float32)
+        obs["lidar_max_range"] = np.array([cfg.lidar.max_range], dtype=np.float32)
+        obs["odometry"] = self._odometry[robot].copy()
+        obs["intrinsics"] = np.stack([self.cameras[v].intrinsics for v in VIEWS])
+        obs["extrinsics"] = np.stack([self.cameras[v].extrinsics for v in VIEWS])
+        obs["image_size"] = np.array([cam.width, cam.height], dtype=np.int64)
+        obs["instruction"] = self.episode.instruction
+        if cfg.observe_segmentation:
+            if not masks:
+                masks = {v: np.zeros((cam.height, cam.width), dtype=np.int32) for v in VIEWS}
+            obs["segmentation"] = np.stack([masks[v] for v in VIEWS]).astype(np.int32)
+        return obs, masks
+
+    def front_mask(self, robot: str = TRACKER) -> np.ndarray:
+        """The front camera's segmentation mask (H, W) from ``robot`` (rendered once per step)."""
+        cached = self._last_front.get(robot)
+        if cached is None or cached[1] is None:
+            images, masks = self.render_views(robot, ("front",), segmentation=True)
+            cached = (images["front"], masks["front"])
+            self._last_front[robot] = cached
+        return cached[1]
+
+    def target_pixel_fraction(self, robot: str = TRACKER) -> float:
+        """The target's share of the front image of ``robot`` (see ``SimConfig.metric_source``)."""
+        if self.config.metric_source == "segmentation":
+            mask = self.front_mask(robot)
+            return float(np.count_nonzero(mask == self.target_seg_id)) / mask.size
+        return self._analytic_fraction(robot)
+
+    def _analytic_fraction(self, robot: str) -> float:
+        target = self.target
+        pose = self.robots[robot].pose
+        cam = self.cameras["front"]
+        local = world_to_body(target.position, pose)
+        if local[0] <= 0.1:
+            return 0.0
+        height = target.appearance.height
+        side = np.array([-local[1], local[0]]) / np.linalg.norm(local) * target.radius * 1.2
+        corners = [np.r_[local + s * side, z] for s in (-1, 1) for z in (0.0, height)]
+        uv, _ = cam.project(np.array(corners))
+        u0, u1 = np.clip([uv[:, 0].min(), uv[:, 0].max()], 0, cam.width)
+        v0, v1 = np.clip([uv[:, 1].min(), uv[:, 1].max()], 0, cam.height)
+        area = max(u1 - u0, 0.0) * max(v1 - v0, 0.0) / (cam.width * cam.height) * 0.55
+        if area <= 0:
+            return 0.0
+        eye = np.array([pose[0], pose[1], cam.position[2]])
+        heights = np.linspace(0.15, height - 0.1, 4)
+        ends = np.column_stack([np.repeat(target.position[None], len(heights), 0), heights])
+        _, hits = self.world.ray_cast(np.repeat(eye[None], len(heights), 0), ends + (ends - eye) * 0.05)
+        visible = float(np.mean(hits == self.world.bodies["target"]))
+        return float(area * visible)
+
+    @property
+    def target_seg_id(self) -> int:
+        return self.world.segmentation_value("target")
+
+    def distance(self, robot: str = TRACKER) -> float:
+        """Straight-line distance (m) between the robot's base and the target's."""
+        return float(np.hypot(*(self.robots[robot].pose[:2] - self.target.position)))
+
+    def step_record(self, robot: str = TRACKER) -> StepRecord:
+        """The metric record of the current step for ``robot``."""
+        contacts = self.contacts.get(robot, set())
+        return StepRecord(distance=self.distance(robot), target_pixel_fraction=self.target_pixel_fraction(robot),
+                          target_stopped=self.target.stopped, robot_contact="robot" in contacts,
+                          scene_contact=bool(contacts & {"wall", "furniture"}))
+
+    def privileged(self, robot: str = TRACKER) -> dict[str, object]:
+        """True state for ``info``: poses, people, the target's segmentation value and contacts."""
+        people = [{"name": w.name, "seg_id": self.world.segmentation_value(w.name), "position": w.position.copy(),
+                   "yaw": w.yaw, "velocity": w.velocity.copy(), "appearance": w.appearance.to_dict(),
+                   "is_target": w is self.target} for w in self.walkers]
+        info: dict[str, object] = {
+            "robot_pose": self.robots[robot].pose.copy(),
+            "robot_velocity": self.robots[robot].velocity.copy(),
+            "target_pose": np.r_[self.target.position, self.target.yaw],
+            "target_velocity": self.target.velocity.copy(),
+            "target_seg_id": self.target_seg_id,
+            "target_stopped": self.target.stopped,
+            "people": people,
+            "contacts": sorted(self.contacts.get(robot, set())),
+            "step": self.step_count,
+        }
+        other = OPPONENT if robot == TRACKER else TRACKER
+        if other in self.robots:
+            info["other_robot_pose"] = self.robots[other].pose.copy()
+        return info
+
+    def close(self) -> None:
+        self.world.close()
+
+
+__all__ = ["TrackingSim", "SimConfig", "TRACKER", "OPPONENT", "SEG_BACKGROUND"]
