@@ -14,11 +14,11 @@ INFEASIBLE: float = 1e6
 """Cost of a pair outside a gate."""
 
 
-def mahalanobis_sq(tracks: Sequence[Track], z: np.ndarray, R: np.ndarray) -> np.ndarray:
+def mahalanobis_sq(tracks: Sequence[Track], z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Squared Mahalanobis distances (T, N) between track predictions and floor points z (N, 2) with
-    covariances R (N, 2, 2): d^2 = y' (H P H' + R)^-1 y, y = z - H x."""
+    covariances R (N, 2, 2), d^2 = y' S^-1 y with y = z - H x, S = H P H' + R, and log det S (T, N)."""
     if not tracks or len(z) == 0:
-        return np.zeros((len(tracks), len(z)))
+        return np.zeros((len(tracks), len(z))), np.zeros((len(tracks), len(z)))
     xs = np.array([t.kf.x[:2, 0] for t in tracks])
     Ps = np.array([t.kf.P[:2, :2] for t in tracks])
     y = z[None, :, :] - xs[:, None, :]
@@ -26,7 +26,7 @@ def mahalanobis_sq(tracks: Sequence[Track], z: np.ndarray, R: np.ndarray) -> np.
     a, b, c, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 0], S[..., 1, 1]
     det = a * d - b * c
     y0, y1 = y[..., 0], y[..., 1]
-    return (d * y0 * y0 - (b + c) * y0 * y1 + a * y1 * y1) / det
+    return (d * y0 * y0 - (b + c) * y0 * y1 + a * y1 * y1) / det, np.log(det)
 
 
 def appearance_distance(tracks: Sequence[Track], embeddings: np.ndarray | None,
@@ -45,11 +45,12 @@ def appearance_distance(tracks: Sequence[Track], embeddings: np.ndarray | None,
     return out
 
 
-def combined_cost(d2: np.ndarray, app: np.ndarray, gate_chi2: float, appearance_gate: float,
-                  appearance_weight: float) -> np.ndarray:
-    """Cost (T, N) = (1 - lambda) d^2 / gate + lambda d_app / appearance_gate inside both gates, motion only
-    where appearance is unknown, ``INFEASIBLE`` outside a gate."""
-    motion = d2 / gate_chi2
+def combined_cost(d2: np.ndarray, logdet: np.ndarray, app: np.ndarray, gate_chi2: float,
+                  appearance_gate: float, appearance_weight: float) -> np.ndarray:
+    """Cost (T, N) = (1 - lambda) nll / gate + lambda d_app / appearance_gate inside both gates, with the
+    motion negative log-likelihood nll = d^2 + log det S (so a coasting track's broad prediction does not
+    out-bid a fresh one), motion only where appearance is unknown, ``INFEASIBLE`` outside a gate."""
+    motion = (d2 + logdet) / gate_chi2
     known = ~np.isnan(app)
     cost = motion.copy()
     cost[known] = (1.0 - appearance_weight) * motion[known] + appearance_weight * app[known] / appearance_gate

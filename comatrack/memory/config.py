@@ -44,7 +44,7 @@ class KalmanMemoryConfig:
 
     dt: float = CONTROL_DT
     """Time between updates (s)."""
-    process_noise: float = 0.5
+    process_noise: float = 0.3
     """Spectral density q of the white-noise acceleration of the constant-velocity model (m^2/s^3);
     Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]] per axis."""
     measurement_std: float = 0.15
@@ -61,10 +61,16 @@ class KalmanMemoryConfig:
     """Weight lambda of appearance in the cost (1 - lambda) d^2/gate + lambda d_app/appearance_gate."""
     appearance_gate: float = 0.35
     """Largest cosine distance 1 - max_k <g_k, e> to a track's gallery that may match."""
+    ambiguity_d2: float = 4.0
+    """A match whose swap with another track costs less than this much more (in d^2 + log det S units)
+    is ambiguous: both tracks coast instead of updating (two look-alikes crossing or occluding)."""
+    ambiguity_hold: int = 8
+    """Most consecutive steps a track may be held back as ambiguous before it commits (0: never hold)."""
     gallery_size: int = 30
     """Embeddings kept per track for re-identification."""
     reid_speed: float = 1.5
-    """Top walking speed (m/s) bounding where a coasting track can reappear for appearance re-id."""
+    """Walking speed (m/s) bounding how far from its prediction a coasting track can reappear for appearance
+    re-id: radius reid_speed * steps unseen * dt + 3 sigma of the detection."""
     reid_appearance_gate: float = 0.15
     """Cosine distance under which an out-of-gate detection re-identifies a coasting track (described
     instructions only: clones make appearance meaningless)."""
@@ -97,12 +103,13 @@ class KalmanMemoryConfig:
 
     def __post_init__(self) -> None:
         _positive(self, "dt", "process_noise", "measurement_std", "initial_velocity_std", "gate_chi2",
-                  "appearance_gate", "reid_speed", "grounding_margin")
+                  "appearance_gate", "reid_speed", "grounding_margin", "ambiguity_d2")
         _non_negative(self, "min_measurement_std", "merge_distance", "grounding_tie_tol", "reid_appearance_gate")
         _unit(self, "appearance_weight", "ambiguity_penalty", "reacquire_threshold")
         _unit(self, "coast_velocity_decay", "grounding_rate", "confidence_rate", "coast_confidence_decay",
               open_low=True)
         _integers(self, "gallery_size", "n_init", "max_age", "target_max_age", "window")
+        _integers(self, "ambiguity_hold", minimum=0)
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}, got {self.selection!r}")
 

@@ -6,7 +6,8 @@ an episode through a memory; :func:`evaluate` scores the outputs:
 
 * ``correct_fraction``: steps whose selected track is the true target / all steps (no belief counts wrong);
   the selected identity is the ``gt_id`` of the detection the belief was matched to (found by ``view`` and
-  ``box``), carried over by track id while the track coasts;
+  ``box``), carried over by track id while the track coasts, and kept CLEAR-MOT style while the previous
+  identity is still detected within ``keep_radius`` of the belief;
 * ``id_switches``: changes of the selected ground-truth identity between steps where it is known;
 * ``position_error``: mean |belief position - true position| (m) over steps with both.
 """
@@ -98,8 +99,15 @@ def matched_detection(belief: TargetBelief, detections: Sequence[Detection]) -> 
     return best
 
 
-def evaluate(episode: Episode, outputs: Sequence[MemoryOutput]) -> EpisodeMetrics:
-    """Score a memory's ``outputs`` (one per step) on ``episode``."""
+def _near(detections: Sequence[Detection], gt_id: Any, xy: np.ndarray, radius: float) -> bool:
+    return any(d.extra.get("gt_id") == gt_id and d.floor_xy is not None
+               and float(np.linalg.norm(np.asarray(d.floor_xy) - xy)) < radius for d in detections)
+
+
+def evaluate(episode: Episode, outputs: Sequence[MemoryOutput], keep_radius: float = 0.3) -> EpisodeMetrics:
+    """Score a memory's ``outputs`` (one per step) on ``episode``. As in CLEAR MOT, the previous step's
+    identity is kept while that person is detected within ``keep_radius`` (m) of the belief, so two people
+    passing through the same spot do not count as a switch unless the belief leaves with the wrong one."""
     if len(outputs) != len(episode):
         raise ValueError(f"outputs has {len(outputs)} steps, episode {len(episode)}")
     track_gt: dict[int, Any] = {}
@@ -115,6 +123,9 @@ def evaluate(episode: Episode, outputs: Sequence[MemoryOutput]) -> EpisodeMetric
             det = matched_detection(belief, dets)
             if det is not None:
                 ident = det.extra.get("gt_id")
+                previous = selected[-1] if selected else None
+                if previous is not None and ident != previous and _near(dets, previous, belief.position, keep_radius):
+                    ident = previous  # CLEAR-MOT continuity: the old correspondence still holds
                 if belief.track_id >= 0:
                     track_gt[belief.track_id] = ident
             elif belief.track_id >= 0:

@@ -82,6 +82,8 @@ class Track:
         self.detection: Detection | None = detection
         self.match_d2 = 0.0
         self.match_app: float | None = None
+        self.ambiguous_steps = 0
+        """Consecutive steps the match was held back as ambiguous (see ``MultiObjectTracker``)."""
         self._gallery = np.zeros((cfg.gallery_size, 0))
         self._gallery_n = 0
         self._gallery_next = 0

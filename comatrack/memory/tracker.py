@@ -1,6 +1,7 @@
 """Multi-object tracker over floor points in the odometry frame (one label), in the spirit of DeepSORT:
-predict, a matching cascade (fresh tracks, then coasting ones, then appearance re-identification, then
-tentative ones), update, births and deletions."""
+predict, matching in stages (confirmed and coasting tracks together on a negative-log-likelihood plus
+appearance cost, then appearance re-identification of coasting tracks, then tentative tracks), update,
+births and deletions."""
 
 from __future__ import annotations
 
@@ -46,7 +47,8 @@ class MultiObjectTracker:
         self._next_id = 0
         self._id_offset = {"person": 0, "robot": 100000}.get(label, 200000)
         self.rival_d2: dict[int, float] = {}
-        """Per matched track id: smallest d^2 of another look-alike detection inside its gate (inf if none)."""
+        """Per matched track id: smallest d^2 of another look-alike detection inside its gate, or of another
+        confirmed track to its detection (inf if none): how ambiguous its match was."""
 
     def reset(self) -> None:
         self.tracks = []
@@ -68,36 +70,45 @@ class MultiObjectTracker:
         for t in self.tracks:
             t.predict()
         n = len(meas)
-        d2 = mahalanobis_sq(self.tracks, meas.z, meas.R)
+        d2, logdet = mahalanobis_sq(self.tracks, meas.z, meas.R)
         app = appearance_distance(self.tracks, meas.embeddings, meas.has_embedding)
-        cost = combined_cost(d2, app, cfg.gate_chi2, cfg.appearance_gate, cfg.appearance_weight)
+        cost = combined_cost(d2, logdet, app, cfg.gate_chi2, cfg.appearance_gate, cfg.appearance_weight)
         free = np.ones(n, dtype=bool)
-        matches: list[tuple[int, int]] = []
 
-        fresh = [i for i, t in enumerate(self.tracks) if t.is_confirmed and t.time_since_update == 1]
-        coasting = [i for i, t in enumerate(self.tracks) if t.is_confirmed and t.time_since_update > 1]
+        confirmed = [i for i, t in enumerate(self.tracks) if t.is_confirmed]
+        coasting = [i for i in confirmed if self.tracks[i].time_since_update > 1]
         tentative = [i for i, t in enumerate(self.tracks) if t.state is TrackState.TENTATIVE]
-        for rows in (fresh, coasting):
-            matches += self._match(rows, cost, free)
+        matches = self._match(confirmed, cost, free)
         if appearance_reid and coasting:
             matches += self._match_by_appearance(coasting, matches, meas, app, free)
         matches += self._match(tentative, cost, free)
 
+        held = self._ambiguous(matches, confirmed, cost)
         self.rival_d2 = {}
         similar = np.isnan(app) | (app <= cfg.appearance_gate)
         in_gate = (d2 <= cfg.gate_chi2) & similar
         matched_rows = set()
+        is_confirmed = np.array([t.is_confirmed for t in self.tracks], dtype=bool)
         for i, j in matches:
             t = self.tracks[i]
             matched_rows.add(i)
+            if i in held:
+                continue
             others = in_gate[i].copy()
             others[j] = False
-            self.rival_d2[t.id] = float(d2[i, others].min()) if others.any() else float("inf")
+            claimants = in_gate[:, j] & is_confirmed
+            claimants[i] = False
+            rival = min(d2[i, others].min(initial=np.inf), d2[claimants, j].min(initial=np.inf))
+            self.rival_d2[t.id] = float(rival)
             a = None if np.isnan(app[i, j]) else float(app[i, j])
             t.update(meas.z[j], meas.R[j], meas.detections[j], float(meas.grounding[j]), step, d2[i, j], a,
-                     add_appearance=not others.any())
+                     add_appearance=not np.isfinite(rival))
         for i, t in enumerate(self.tracks):
-            if i not in matched_rows:
+            if i in held:
+                t.ambiguous_steps += 1
+            else:
+                t.ambiguous_steps = 0
+            if i not in matched_rows or i in held:
                 t.mark_missed(protected=(t.id == protected))
         for j in np.flatnonzero(free):
             self.tracks.append(Track(self._id_offset + self._next_id, self.label, meas.z[j], meas.R[j], self.model,
@@ -105,6 +116,33 @@ class MultiObjectTracker:
             self._next_id += 1
         self.tracks = [t for t in self.tracks if t.state is not TrackState.DELETED]
         return self.tracks
+
+    def _ambiguous(self, matches: list[tuple[int, int]], confirmed: list[int], cost: np.ndarray) -> set[int]:
+        """Confirmed tracks whose assignment this step is a near-tie with a swap (two look-alikes at one
+        spot, or one hiding the other): they coast instead of committing, for at most ``ambiguity_hold``
+        steps, so a crossing does not hand one's detections to the other."""
+        cfg = self.cfg
+        if cfg.ambiguity_hold == 0 or len(confirmed) < 2:
+            return set()
+        margin = cfg.ambiguity_d2 / cfg.gate_chi2 / max(1.0 - cfg.appearance_weight, 1e-6)
+        col_of = {i: j for i, j in matches}
+        held: set[int] = set()
+        for i, j in matches:
+            if i not in confirmed:
+                continue
+            for k in confirmed:
+                if k == i or cost[k, j] >= 1e6:
+                    continue
+                l = col_of.get(k)
+                if l is None:
+                    gap = cost[k, j] - cost[i, j]
+                elif cost[i, l] < 1e6:
+                    gap = cost[i, l] + cost[k, j] - cost[i, j] - cost[k, l]
+                else:
+                    continue
+                if gap < margin:
+                    held.update((i, k))
+        return {i for i in held if self.tracks[i].ambiguous_steps < cfg.ambiguity_hold}
 
     @staticmethod
     def _match(rows: list[int], cost: np.ndarray, free: np.ndarray) -> list[tuple[int, int]]:
@@ -120,7 +158,7 @@ class MultiObjectTracker:
     def _match_by_appearance(self, coasting: list[int], matches: list[tuple[int, int]], meas: Measurements,
                              app: np.ndarray, free: np.ndarray) -> list[tuple[int, int]]:
         """Re-identify coasting tracks left unmatched by a close appearance match to their gallery, within the
-        distance a walker could cover since it was last seen (``reid_speed``)."""
+        distance a walker could stray from the track's prediction since it was last seen (``reid_speed``)."""
         cfg = self.cfg
         taken = {i for i, _ in matches}
         rows = [i for i in coasting if i not in taken]
@@ -130,8 +168,9 @@ class MultiObjectTracker:
         cost = np.full((len(rows), cols.size), 1e6)
         for r, i in enumerate(rows):
             t = self.tracks[i]
-            reach = cfg.reid_speed * t.time_since_update * cfg.dt + 3.0 * cfg.measurement_std
-            dist = np.linalg.norm(meas.z[cols] - t.last_xy, axis=1)
+            sigma = np.sqrt(0.5 * np.trace(meas.R[cols], axis1=1, axis2=2))
+            reach = cfg.reid_speed * t.time_since_update * cfg.dt + 3.0 * sigma
+            dist = np.linalg.norm(meas.z[cols] - t.x[:2], axis=1)
             a = app[i, cols]
             ok = (dist <= reach) & ~np.isnan(a) & (a <= cfg.reid_appearance_gate)
             cost[r, ok] = a[ok]

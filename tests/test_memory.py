@@ -1,0 +1,301 @@
+"""Behaviour of the ``kalman`` and ``none`` memories on synthetic detection streams with known ground truth."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from comatrack.contract import Detection, MemoryOutput, TargetMemory
+from comatrack.memory import KalmanMemory, KalmanMemoryConfig, NoneMemory, NoneMemoryConfig
+from comatrack.memory.evaluation import evaluate, run_memory
+from comatrack.memory.synthetic import Noise, Walker, appearance, line, render, static_robot
+from comatrack.registry import build, names
+
+SEEDS = (0, 1, 2, 3, 4)
+
+
+def target_ids(outputs: list[MemoryOutput]) -> list[int | None]:
+    return [None if o.target is None else o.target.track_id for o in outputs]
+
+
+# -- registry and protocol --------------------------------------------------------------------------------
+def test_registered_and_protocol() -> None:
+    assert {"kalman", "none"} <= set(names("memory"))
+    for name in ("kalman", "none"):
+        memory = build("memory", name)
+        assert isinstance(memory, TargetMemory)
+        memory.reset()
+    assert isinstance(build("memory", "kalman", window=3), KalmanMemory)
+    with pytest.raises(KeyError, match="kalman"):
+        build("memory", "no-such-memory")
+
+
+# -- occlusion --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("clones", [True, False])
+def test_target_hidden_two_seconds_keeps_identity(seed: int, clones: bool) -> None:
+    """The target walks behind a wall for 2 s (20 steps) while a second person stands 1.5 m from where it
+    reappears; the memory coasts, reports growing uncertainty, and re-attaches the same track."""
+    rng = np.random.default_rng(seed)
+    steps = 70
+    look = appearance(rng)
+    target = Walker(0, line((4.0, 1.0), (0.0, -1.0), steps), look, grounding=0.9)  # hidden y = -1 .. -3
+    target.visible = np.ones(steps, dtype=bool)
+    target.visible[20:40] = False
+    other = Walker(1, line((5.5, -3.0), (0.0, 0.0), steps), look if clones else appearance(rng),
+                   grounding=0.9 if clones else 0.2)
+    episode = render([target, other], static_robot(steps), rng, target_id=0, odom_origin=(3.0, -1.0, 0.7))
+    memory = KalmanMemory()
+    outputs = run_memory(memory, episode, selection="first_in_view" if clones else "grounding")
+    ids = target_ids(outputs)
+    assert ids[19] is not None and all(i == ids[19] for i in ids[19:]), "track identity changed"
+    hidden = [o.target for o in outputs[20:40]]
+    assert not any(b.visible for b in hidden)
+    assert [b.steps_since_seen for b in hidden] == list(range(1, 21))
+    var = [b.covariance[0, 0] + b.covariance[1, 1] for b in hidden]
+    assert all(b > a for a, b in zip(var, var[1:])), "coasting covariance must grow"
+    assert hidden[-1].identity_confidence < outputs[19].target.identity_confidence
+    assert outputs[45].target.visible
+    metrics = evaluate(episode, outputs)
+    assert metrics.correct_fraction == 1.0 and metrics.id_switches == 0
+    assert metrics.position_error < 0.35
+
+
+# -- crossing clones --------------------------------------------------------------------------------------
+def crossing(seed: int, occlude: bool) -> tuple[object, int]:
+    """Two identical people cross in an X at (4, 0) at t = 2 s; the one nearer the front axis is the target;
+    with ``occlude`` the farther one is hidden behind the nearer for the 5 steps around the crossing."""
+    rng = np.random.default_rng(seed)
+    steps = 50
+    look = appearance(rng)
+    a = Walker(0, line((3.0, 1.0), (0.5, -0.5), steps) + 0.0, look)  # crosses (4, 0) at t = 2 s
+    b = Walker(1, line((5.6, 1.2), (-0.8, -0.6), steps), look)        # crosses (4, 0) at t = 2 s
+    if occlude:
+        b.visible = np.ones(steps, dtype=bool)
+        b.visible[18:23] = False
+    episode = render([a, b], static_robot(steps), rng, target_id=1, noise=Noise(position_std=0.08))
+    return episode, 1
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("occlude", [False, True])
+def test_identical_people_crossing_do_not_switch(seed: int, occlude: bool) -> None:
+    episode, _ = crossing(seed, occlude)
+    first = episode.detections[0]
+    bearings = {d.extra["gt_id"]: abs(math.atan2(d.floor_xy[1], d.floor_xy[0])) for d in first}
+    assert min(bearings, key=bearings.get) == episode.target_id  # the target is first in view
+    memory = KalmanMemory()
+    outputs = run_memory(memory, episode, selection="first_in_view")
+    metrics = evaluate(episode, outputs)
+    assert metrics.id_switches == 0 and metrics.correct_fraction == 1.0
+    # the memory should notice the ambiguity around the crossing
+    conf = [o.target.identity_confidence for o in outputs]
+    assert min(conf[15:25]) < conf[12]
+    # and the baseline, which has no memory, does switch: the test discriminates
+    base = evaluate(episode, run_memory(NoneMemory(), episode))
+    assert base.id_switches >= 1
+
+
+# -- look-alike from the wrong side ---------------------------------------------------------------------
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("selection", ["first_in_view", "grounding"])
+def test_lookalike_from_wrong_side_not_taken(seed: int, selection: str) -> None:
+    """The target walks right (-y) behind a wall; 0.5 s later an identical person (same look, same grounder
+    score) steps out on the side the target came from, walking the other way. The lock must not jump to it,
+    and must pick the target up again when it comes out on the far side."""
+    rng = np.random.default_rng(seed)
+    steps = 60
+    look = appearance(rng)
+    target = Walker(0, line((4.0, 1.0), (0.0, -1.0), steps), look, grounding=0.9)
+    target.visible = np.ones(steps, dtype=bool)
+    target.visible[25:45] = False                       # hidden from y = -1.5 to y = -3.5
+    clone = Walker(1, line((4.2, -3.0), (0.0, 1.0), steps), look, grounding=0.9)  # at y = -0.5 at step 25
+    clone.visible = np.zeros(steps, dtype=bool)
+    clone.visible[30:] = True
+    episode = render([target, clone], static_robot(steps), rng, target_id=0)
+    outputs = run_memory(KalmanMemory(), episode, selection=selection)
+    metrics = evaluate(episode, outputs)
+    assert metrics.id_switches == 0 and metrics.correct_fraction == 1.0
+    ids = target_ids(outputs)
+    assert len(set(ids)) == 1
+    assert outputs[50].target.visible and outputs[50].target.position[1] < -3.5
+    # the baseline takes the look-alike as soon as the target is hidden
+    base = evaluate(episode, run_memory(NoneMemory(), episode))
+    assert base.correct_fraction < 0.8
+
+
+# -- missed frames --------------------------------------------------------------------------------------
+def test_missed_frame_advances_filters() -> None:
+    rng = np.random.default_rng(7)
+    steps = 30
+    target = Walker(0, line((3.0, 0.0), (1.0, 0.5), steps), appearance(rng))
+    episode = render([target], static_robot(steps), rng, target_id=0, noise=Noise(position_std=0.03))
+    memory = KalmanMemory()
+    memory.reset()
+    for t in range(20):
+        out = memory.update(episode.detections[t], episode.grounding[t], episode.odometry[t])
+    before = out.target
+    empty = memory.update([], np.zeros(0), episode.odometry[20])
+    after = empty.target
+    assert after is not None and not after.visible and after.steps_since_seen == 1
+    assert after.track_id == before.track_id
+    step = after.position - before.position
+    assert np.allclose(step, np.array([1.0, 0.5]) * 0.1, atol=0.03), step
+    assert np.trace(after.covariance) > np.trace(before.covariance)
+    assert empty.window[-1].position is not None and len(empty.window) == memory.config.window
+    back = memory.update(episode.detections[21], episode.grounding[21], episode.odometry[21]).target
+    assert back.visible and back.track_id == before.track_id
+    assert NoneMemory().update([], np.zeros(0), episode.odometry[20]).target is None
+
+
+# -- turning robot --------------------------------------------------------------------------------------
+def turning_robot(steps: int, rate: float = 1.2) -> np.ndarray:
+    """A robot driving a 1.5 m circle while yawing at ``rate`` rad/s (poses (steps, 3), world frame)."""
+    t = np.arange(steps) * 0.1
+    return np.column_stack([1.5 * np.sin(0.5 * t), 1.5 * (1 - np.cos(0.5 * t)), rate * t])
+
+
+@pytest.mark.parametrize("seed", SEEDS[:3])
+def test_turning_robot_odometry_frame(seed: int) -> None:
+    """Two identical people, one standing and one walking, seen from a robot that spins 1.2 rad/s: in the
+    odometry frame the standing one has ~0 velocity, the belief is right in the current robot frame, and the
+    identity holds. Ignoring the odometry (a fixed pose) breaks it, so the test measures the compensation."""
+    rng = np.random.default_rng(seed)
+    steps = 60
+    look = appearance(rng)
+    standing = Walker(0, line((3.0, 0.5), (0.0, 0.0), steps), look)
+    walking = Walker(1, line((2.0, -3.0), (0.6, 0.6), steps), look)
+    poses = turning_robot(steps)
+    episode = render([standing, walking], poses, rng, target_id=0, odom_origin=(-2.0, 1.0, -1.0))
+    outputs = run_memory(KalmanMemory(), episode, selection="first_in_view")
+    metrics = evaluate(episode, outputs)
+    assert metrics.correct_fraction == 1.0 and metrics.id_switches == 0
+    assert metrics.position_error < 0.2
+    late = outputs[30:]
+    assert np.mean([np.linalg.norm(o.target.velocity) for o in late]) < 0.2
+    # the window is re-expressed in the current robot frame: a standing target sits still in it
+    window = np.array([b.position for b in outputs[-1].window])
+    assert np.max(np.linalg.norm(window - episode.target_xy[-1], axis=1)) < 0.3
+    frozen = type(episode)(episode.detections, episode.grounding, np.zeros_like(episode.odometry), 0,
+                           episode.target_xy)
+    blind = run_memory(KalmanMemory(), frozen, selection="first_in_view")
+    assert np.mean([np.linalg.norm(o.target.velocity) for o in blind[30:]]) > 1.0
+
+
+# -- described instructions: grounding lock and re-acquisition ---------------------------------------------
+def test_grounding_lock_prefers_described_person() -> None:
+    """DT: a distractor is nearer the front axis, the grounder prefers the target; ``auto`` locks the target."""
+    rng = np.random.default_rng(3)
+    steps = 40
+    target = Walker(0, line((4.0, 2.0), (0.0, -0.3), steps), appearance(rng), grounding=0.8)
+    distractor = Walker(1, line((4.0, 0.1), (0.0, 0.0), steps), appearance(rng), grounding=0.2)
+    episode = render([target, distractor], static_robot(steps), rng, target_id=0,
+                     noise=Noise(grounding_std=0.05))
+    outputs = run_memory(KalmanMemory(), episode)
+    assert evaluate(episode, outputs).correct_fraction == 1.0
+    generic = run_memory(KalmanMemory(), episode, selection="first_in_view")
+    assert evaluate(episode, generic).correct_fraction == 0.0  # the other rule locks the other person
+
+
+def test_low_confidence_lock_is_reacquired() -> None:
+    """Only a distractor is in view at first (a tie, so ``auto`` locks it first-in-view); the described
+    target then walks in with clearly higher grounder scores: confidence falls and the lock moves to it."""
+    rng = np.random.default_rng(5)
+    steps = 80
+    distractor = Walker(1, line((3.0, 0.0), (0.0, 0.0), steps), appearance(rng), grounding=0.3)
+    target = Walker(0, line((5.0, 3.0), (0.0, -0.5), steps), appearance(rng), grounding=0.9)
+    target.visible = np.arange(steps) >= 10
+    episode = render([target, distractor], static_robot(steps), rng, target_id=0,
+                     noise=Noise(grounding_std=0.05))
+    outputs = run_memory(KalmanMemory(), episode)
+    metrics = evaluate(episode, outputs)
+    assert metrics.selected[5] == 1 and metrics.selected[-1] == 0
+    assert metrics.id_switches == 1
+    conf = [o.target.identity_confidence for o in outputs]
+    switch = metrics.selected.index(0)
+    assert 10 < switch < 30                                   # not at once: the lock is kept a while
+    assert conf[switch - 1] < 0.5 < conf[9]                   # confidence fell before the switch
+    assert all(s == 0 for s in metrics.selected[switch:])
+
+
+# -- opponent ---------------------------------------------------------------------------------------------
+def test_opponent_tracked_apart_from_people() -> None:
+    rng = np.random.default_rng(11)
+    steps = 40
+    person = Walker(0, line((3.0, 0.0), (0.3, 0.0), steps), appearance(rng))
+    robot = Walker(50, line((1.0, 0.5), (0.4, 0.0), steps), appearance(rng), label="robot")
+    robot.visible = np.ones(steps, dtype=bool)
+    robot.visible[25:30] = False
+    episode = render([person, robot], static_robot(steps), rng, target_id=0)
+    outputs = run_memory(KalmanMemory(), episode)
+    assert outputs[1].opponent is None            # still tentative
+    opp = [o.opponent for o in outputs[5:]]
+    assert all(o is not None for o in opp) and len({o.track_id for o in opp}) == 1
+    assert not opp[27 - 5].visible and opp[27 - 5].steps_since_seen == 3
+    truth = robot.path[-1]
+    assert np.linalg.norm(outputs[-1].opponent.position - truth) < 0.25
+    assert evaluate(episode, outputs).correct_fraction == 1.0
+    assert outputs[-1].target.track_id != outputs[-1].opponent.track_id
+
+
+def test_window_length_and_order() -> None:
+    rng = np.random.default_rng(2)
+    steps = 12
+    episode = render([Walker(0, line((3.0, 0.0), (0.5, 0.0), steps), appearance(rng))], static_robot(steps),
+                     rng, target_id=0, noise=Noise(position_std=0.01))
+    outputs = run_memory(KalmanMemory(window=4), episode)
+    assert [len(o.window) for o in outputs[:5]] == [1, 2, 3, 4, 4]
+    xs = [b.position[0] for b in outputs[-1].window]
+    assert xs == sorted(xs) and outputs[-1].window[-1].position[0] == pytest.approx(outputs[-1].target.position[0])
+
+
+def test_same_seed_same_outputs() -> None:
+    def play() -> list[np.ndarray]:
+        rng = np.random.default_rng(9)
+        from comatrack.memory.synthetic import crowd
+        episode = render(crowd(rng, 6, 40, clones=True), static_robot(40), rng, target_id=0)
+        return [o.target.position for o in run_memory(KalmanMemory(), episode) if o.target is not None]
+
+    a, b = play(), play()
+    assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+def test_detections_without_floor_point_are_ignored() -> None:
+    memory = KalmanMemory()
+    det = Detection(view="front", box=np.zeros(4), score=0.9)
+    out = memory.update([det], np.array([1.0]), np.zeros(3))
+    assert out.target is None
+    with pytest.raises(ValueError, match="grounding"):
+        memory.update([det], np.zeros(2), np.zeros(3))
+
+
+# -- invalid parameters -----------------------------------------------------------------------------------
+@pytest.mark.parametrize("field, value", [
+    ("dt", 0.0), ("process_noise", -1.0), ("measurement_std", float("nan")), ("gate_chi2", 0.0),
+    ("appearance_weight", 1.5), ("appearance_gate", 0.0), ("n_init", 0), ("n_init", 2.5), ("max_age", 0),
+    ("target_max_age", True), ("window", 0), ("gallery_size", 0), ("coast_velocity_decay", 0.0),
+    ("coast_velocity_decay", 1.2), ("selection", "nearest"), ("reacquire_threshold", -0.1),
+    ("merge_distance", -1.0), ("confidence_rate", 0.0), ("grounding_margin", 0.0), ("reid_speed", 0.0),
+])
+def test_invalid_kalman_parameters_raise(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=field):
+        KalmanMemoryConfig(**{field: value})
+    with pytest.raises(ValueError, match=field):
+        build("memory", "kalman", **{field: value})
+
+
+@pytest.mark.parametrize("field, value", [("measurement_std", 0.0), ("velocity_std", -1.0), ("window", 0),
+                                          ("grounding_tie_tol", -1e-3)])
+def test_invalid_none_parameters_raise(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=field):
+        NoneMemoryConfig(**{field: value})
+
+
+def test_invalid_reset_and_odometry_raise() -> None:
+    memory = KalmanMemory()
+    with pytest.raises(ValueError, match="selection"):
+        memory.reset(selection="nearest")
+    with pytest.raises(ValueError, match="odometry"):
+        memory.update([], np.zeros(0), np.array([0.0, np.nan, 0.0]))
