@@ -1,9 +1,8 @@
 """Perception: multi-view detection, re-identification and instruction grounding (never imports sim).
 
-Importing this package registers the classical and oracle stages: detectors ``"oracle"``,
-``"classical"`` (alias ``"hsv"``), embedder ``"hsv"``, grounder ``"keyword"``. The learned stages
-(``"cnn"`` detector/embedder, ``"text"`` grounder) register when :mod:`comatrack.perception.learned`
-is imported (it needs torch), which this package does lazily on first use of those names.
+Importing this package registers every stage: detectors ``"oracle"``, ``"classical"`` (alias ``"hsv"``)
+and ``"cnn"``; embedders ``"hsv"`` and ``"cnn"``; grounders ``"keyword"`` and ``"text"``. The learned
+stages load their checkpoint (``perception/data/perception_cnn.pt``) when constructed, not on import.
 """
 
 from .appearance import ColourNamer, HSVEmbedder, HSVEmbedderConfig
@@ -11,11 +10,13 @@ from .classical import ClassicalDetector, ClassicalDetectorConfig
 from .common import PerceptionInputError
 from .grounding import KeywordGrounder, KeywordGrounderConfig
 from .language import Attributes, parse_instruction
+from .learned import CNNDetector, CNNDetectorConfig, CNNEmbedder, CNNEmbedderConfig, TextGrounder, TextGrounderConfig
 from .oracle import OracleDetector, OracleDetectorConfig
 from .projection import LidarRefiner, box_floor_point, floor_point, fuse_views
 
 __all__ = [
-    "Attributes", "ClassicalDetector", "ClassicalDetectorConfig", "ColourNamer", "HSVEmbedder",
+    "Attributes", "CNNDetector", "CNNDetectorConfig", "CNNEmbedder", "CNNEmbedderConfig", "TextGrounder",
+    "TextGrounderConfig", "ClassicalDetector", "ClassicalDetectorConfig", "ColourNamer", "HSVEmbedder",
     "HSVEmbedderConfig", "KeywordGrounder", "KeywordGrounderConfig", "LidarRefiner", "OracleDetector",
     "OracleDetectorConfig", "PerceptionInputError", "box_floor_point", "floor_point", "fuse_views",
     "parse_instruction",

@@ -161,5 +161,5 @@ class HSVEmbedder:
             image = np.asarray(image)
             if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
                 raise PerceptionInputError(f"image {det.view!r} must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
-            out.append(replace(det, embedding=self.embed_box(image, det.box)))
+            out.append(replace(det, embedding=self.embed_box(image, det.box), extra={**det.extra, "embedder": "hsv"}))
         return out

@@ -1,0 +1,90 @@
+"""Rendered, labelled frames from the simulator for training and evaluating perception.
+
+This is the one place perception data meets the simulator (learning joins sim and stages). A frame holds
+the env's observation dict (with segmentation) and, from the privileged ``info``, each person's
+segmentation id, robot-frame floor position (m) and appearance attributes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Iterator
+
+import numpy as np
+
+from comatrack.contract import Observation
+from comatrack.geometry import world_to_body
+
+
+@dataclass
+class Frame:
+    """One labelled observation.
+
+    ``obs``: the env's observation dict; ``people``: seg id -> {"xy": (2,) robot frame m,
+    "appearance": dict}; ``robots``: seg id -> (2,) robot-frame xy (m) of other robots (if known);
+    ``target``: the target's seg id; ``episode``: episode index; ``phrasing``: "seen"/"unseen".
+    """
+
+    obs: dict[str, Any]
+    people: dict[int, dict[str, Any]]
+    target: int
+    episode: int
+    step: int
+    phrasing: str = "seen"
+    robots: dict[int, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def observation(self) -> Observation:
+        return Observation.from_dict(self.obs, step=self.step)
+
+
+def _people(info: dict[str, Any]) -> dict[int, dict[str, Any]]:
+    pose = np.asarray(info["robot_pose"], dtype=float)
+    return {int(p["seg_id"]): {"xy": world_to_body(np.asarray(p["position"], dtype=float), pose),
+                               "appearance": dict(p["appearance"])} for p in info["people"]}
+
+
+def iter_frames(suite: str = "dt", split: str = "train", episodes: range | list[int] = range(10),
+                every: int = 3, steps: int = 45, seed: int = 0, wander: float = 0.3) -> Iterator[Frame]:
+    """Frames from ``episodes`` of a suite/split: the privileged expert drives (plus ``wander`` random
+    yaw noise so people appear in all views), and every ``every``-th step is kept, up to ``steps``.
+
+    Episodes are drawn with the generator's ``sample_episode`` (no reference-length run: perception does
+    not need it); an episode the simulator fails on is skipped (counted in ``iter_frames.skipped``).
+    """
+    from comatrack.sim import TrackEnv
+    from comatrack.sim.generate import sample_episode
+
+    env = TrackEnv(suite=suite, split=split, observe_segmentation=True)
+    rng = np.random.default_rng(seed)
+    iter_frames.skipped = 0  # type: ignore[attr-defined]
+    try:
+        for index in episodes:
+            episode = sample_episode(suite, split, int(index), 0)
+            buffer = []
+            try:
+                obs, info = env.reset(seed=seed, options={"episode": episode})
+                expert = env.expert()
+                expert.reset()
+                for step in range(steps + 1):
+                    if step % every == 0:
+                        buffer.append(Frame(obs=dict(obs), people=_people(info), target=int(info["target_seg_id"]),
+                                            episode=int(index), step=step,
+                                            phrasing=str(episode.instruction_phrasing or "seen")))
+                    action = np.asarray(expert(obs, info), dtype=float)
+                    action[2] = np.clip(action[2] + rng.normal(0.0, wander), -1.0, 1.0)
+                    obs, _, terminated, truncated, info = env.step(action)
+                    if terminated or truncated:
+                        break
+            except (IndexError, ValueError, RuntimeError):
+                iter_frames.skipped += 1  # type: ignore[attr-defined]
+                if not buffer:
+                    continue
+            yield from buffer
+    finally:
+        env.close()
+
+
+def collect(suite: str = "dt", split: str = "train", episodes: range | list[int] = range(10), **kwargs: Any) -> list[Frame]:
+    """:func:`iter_frames` as a list."""
+    return list(iter_frames(suite, split, episodes, **kwargs))

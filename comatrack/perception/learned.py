@@ -1,0 +1,196 @@
+"""Learned perception stages (torch): CNN detector, CNN crop embedder and text grounder.
+
+All three share one checkpoint written by :mod:`comatrack.learning.perception_training` and read with
+``torch.load(weights_only=True)``. The detector runs the four views as one batch; the embedder encodes
+person crops (from any detector); the grounder embeds the instruction with the text encoder trained
+jointly with the crop encoder and scores each person by cosine similarity.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from comatrack.contract import VIEWS, Detection, Observation
+from comatrack.registry import register
+
+from .common import PerceptionInputError, check_cameras, check_images, clean_lidar, make_config, require
+from .language import parse_instruction
+from .networks import CLASSES, CropEncoder, DetectorNet, TextEncoder, Vocabulary, crop_batch, decode
+from .projection import NOMINAL_HEIGHT, LidarRefiner, fuse_views, locate
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "data" / "perception_cnn.pt"
+
+
+@dataclass(frozen=True)
+class LearnedModels:
+    """The three networks and the vocabulary of one checkpoint (eval mode, no grad)."""
+
+    detector: DetectorNet
+    crop: CropEncoder
+    text: TextEncoder
+    vocab: Vocabulary
+
+
+@lru_cache(maxsize=4)
+def load_models(path: str | Path = DEFAULT_CHECKPOINT) -> LearnedModels:
+    """Load (and cache) a checkpoint; raises ``FileNotFoundError`` with the training command if missing."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no perception checkpoint at {path}; train one with "
+                                "comatrack.learning.perception_training.main()")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    vocab = Vocabulary(list(state["vocab"])[2:])
+    dim = int(state["config"]["dim"])
+    detector, crop, text = DetectorNet(), CropEncoder(dim), TextEncoder(len(vocab), dim)
+    detector.load_state_dict(state["detector"])
+    crop.load_state_dict(state["crop"])
+    text.load_state_dict(state["text"])
+    for net in (detector, crop, text):
+        net.eval()
+        for p in net.parameters():
+            p.requires_grad_(False)
+    return LearnedModels(detector, crop, text, vocab)
+
+
+@dataclass(frozen=True)
+class CNNDetectorConfig:
+    """``checkpoint``: path of the trained weights; ``threshold``: heatmap score to keep a peak;
+    ``fuse_distance`` (m): floor distance merging one body seen in two views; ``use_lidar``: refine range;
+    ``body_radius`` (m); ``pixel_sigma`` (px): box-edge noise; ``robot_height`` (m); ``robots``."""
+
+    checkpoint: str = str(DEFAULT_CHECKPOINT)
+    threshold: float = 0.3
+    fuse_distance: float = 0.7
+    use_lidar: bool = True
+    body_radius: float = 0.2
+    pixel_sigma: float = 1.0
+    robot_height: float = 0.4
+    robots: bool = True
+
+    def __post_init__(self) -> None:
+        require(0.0 < self.threshold < 1.0, "threshold", "must be in (0, 1)")
+        require(self.fuse_distance > 0, "fuse_distance", "must be > 0")
+        require(self.body_radius >= 0, "body_radius", "must be >= 0")
+        require(self.pixel_sigma > 0, "pixel_sigma", "must be > 0")
+        require(self.robot_height > 0, "robot_height", "must be > 0")
+
+
+@register("detector", "cnn")
+class CNNDetector:
+    """Centre-heatmap CNN over the four views in one batch; boxes on the floor, fused across views."""
+
+    def __init__(self, config: CNNDetectorConfig | None = None, **overrides: Any) -> None:
+        self.config = make_config(CNNDetectorConfig, config, overrides)
+        self.models = load_models(self.config.checkpoint)
+        self._refiner = LidarRefiner(body_radius=self.config.body_radius)
+
+    def detect(self, observation: Observation) -> list[Detection]:
+        check_cameras(observation)
+        check_images(observation)
+        c = self.config
+        batch = np.stack([np.asarray(observation.images[v]) for v in VIEWS])
+        x = torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)
+        with torch.inference_mode():
+            heat, size, offset = self.models.detector(x)
+        lidar = clean_lidar(observation) if c.use_lidar else None
+        detections = []
+        for view, found in zip(VIEWS, decode(heat, size, offset, c.threshold)):
+            camera = observation.cameras[view]
+            for box, score, cls in found:
+                label = CLASSES[cls]
+                if label == "robot" and not c.robots:
+                    continue
+                box = np.clip(box, 0, [camera.width, camera.height, camera.width, camera.height])
+                if box[2] - box[0] < 1 or box[3] - box[1] < 1:
+                    continue
+                height = NOMINAL_HEIGHT if label == "person" else c.robot_height
+                xy, cov, refined = locate(camera, box, lidar, self._refiner, c.pixel_sigma, height)
+                detections.append(Detection(view=view, box=box, score=score, label=label, floor_xy=xy,
+                                            floor_cov=cov, extra={"lidar": refined}))
+        return fuse_views(detections, c.fuse_distance)
+
+
+@dataclass(frozen=True)
+class CNNEmbedderConfig:
+    """``checkpoint``: path of the trained weights."""
+
+    checkpoint: str = str(DEFAULT_CHECKPOINT)
+
+
+@register("embedder", "cnn")
+class CNNEmbedder:
+    """Embeds each detection's crop with the trained crop encoder (one batch per call)."""
+
+    def __init__(self, config: CNNEmbedderConfig | None = None, **overrides: Any) -> None:
+        self.config = make_config(CNNEmbedderConfig, config, overrides)
+        self.models = load_models(self.config.checkpoint)
+
+    def embed(self, observation: Observation, detections: Sequence[Detection]) -> list[Detection]:
+        if not detections:
+            return []
+        images = []
+        for det in detections:
+            image = observation.images.get(det.view)
+            if image is None:
+                raise PerceptionInputError(f"no image for view {det.view!r} to embed a detection from")
+            image = np.asarray(image)
+            if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+                raise PerceptionInputError(f"image {det.view!r} must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
+            images.append(image)
+        with torch.inference_mode():
+            emb = self.models.crop(crop_batch(images, [d.box for d in detections])).numpy()
+        return [replace(det, embedding=e, extra={**det.extra, "embedder": "cnn"}) for det, e in zip(detections, emb)]
+
+
+@dataclass(frozen=True)
+class TextGrounderConfig:
+    """``checkpoint``: path of the trained weights; ``neutral``: score of every person when the
+    instruction names no attribute (e.g. AT's "the first person in your line of sight")."""
+
+    checkpoint: str = str(DEFAULT_CHECKPOINT)
+    neutral: float = 0.5
+
+    def __post_init__(self) -> None:
+        require(0.0 <= self.neutral <= 1.0, "neutral", "must be in [0, 1]")
+
+
+@register("grounder", "text")
+class TextGrounder:
+    """Score = (1 + cos(text embedding, crop embedding)) / 2 per person, in [0, 1]; robots score 0.
+
+    Detections not embedded by :class:`CNNEmbedder` are embedded with the matching crop encoder first.
+    """
+
+    def __init__(self, config: TextGrounderConfig | None = None, **overrides: Any) -> None:
+        self.config = make_config(TextGrounderConfig, config, overrides)
+        self.models = load_models(self.config.checkpoint)
+        self._embedder = CNNEmbedder(checkpoint=self.config.checkpoint)
+        self._cache: dict[str, np.ndarray] = {}
+
+    def text_embedding(self, instruction: str) -> np.ndarray:
+        """Embedding (D,) of an instruction (cached per string)."""
+        if instruction not in self._cache:
+            with torch.inference_mode():
+                self._cache[instruction] = self.models.text(self.models.vocab.encode([instruction]))[0].numpy()
+        return self._cache[instruction]
+
+    def score(self, instruction: str, observation: Observation, detections: Sequence[Detection]) -> np.ndarray:
+        scores = np.zeros(len(detections))
+        people = [i for i, d in enumerate(detections) if d.label == "person"]
+        if not people:
+            return scores
+        if parse_instruction(instruction).empty:
+            scores[people] = self.config.neutral
+            return scores
+        chosen = [detections[i] for i in people]
+        if any(d.embedding is None or d.extra.get("embedder") != "cnn" for d in chosen):
+            chosen = self._embedder.embed(observation, chosen)
+        text = self.text_embedding(instruction)
+        scores[people] = (1.0 + np.array([float(d.embedding @ text) for d in chosen])) / 2.0
+        return scores

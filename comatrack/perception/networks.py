@@ -1,0 +1,147 @@
+"""Small torch networks for learned perception: a centre-heatmap detector, a crop encoder and a text encoder.
+
+Shapes: images (B, 3, H, W) float in [0, 1]; the detector predicts at stride ``STRIDE``:
+``heat`` (B, C, H/4, W/4) logits for C = 2 classes (person, robot), ``size`` (B, 2, H/4, W/4) box
+log-size ``log(w / STRIDE), log(h / STRIDE)``, ``offset`` (B, 2, H/4, W/4) sub-cell centre offset in cells.
+Crops (N, 3, CROP_H, CROP_W) float in [0, 1] -> embeddings (N, D); token ids (N, T) int64 -> (N, D);
+both L2-normalised so a dot product is the cosine similarity.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from .language import tokenize
+
+STRIDE = 4
+CLASSES = ("person", "robot")
+CROP_H, CROP_W = 32, 16
+PAD, UNK = 0, 1
+
+
+def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, padding=dilation, dilation=dilation, bias=False),
+                         nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class DetectorNet(nn.Module):
+    """Centre-heatmap detector (CenterNet-style), run on all views as one batch."""
+
+    def __init__(self, width: int = 24) -> None:
+        super().__init__()
+        w = width
+        self.stem = nn.Sequential(_conv(3, 16, 2), _conv(16, w, 2), _conv(w, w))  # stride 4
+        self.deep = nn.Sequential(_conv(w, 2 * w, 2), _conv(2 * w, 2 * w, dilation=2))  # stride 8
+        self.lateral = nn.Conv2d(2 * w, w, 1)
+        self.neck = _conv(w, w)
+        self.head = nn.Conv2d(w, len(CLASSES) + 4, 1)
+        with torch.no_grad():
+            self.head.bias[: len(CLASSES)].fill_(-4.0)
+
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        x = (images - 0.5) / 0.25
+        f4 = self.stem(x)
+        f8 = self.deep(f4)
+        up = F.interpolate(self.lateral(f8), size=f4.shape[-2:], mode="nearest")
+        out = self.head(self.neck(f4 + up))
+        c = len(CLASSES)
+        return out[:, :c], out[:, c:c + 2], out[:, c + 2:]
+
+
+class CropEncoder(nn.Module):
+    """Person crop -> L2-normalised appearance embedding, pooled in horizontal stripes (head/torso/legs)."""
+
+    def __init__(self, dim: int = 32, stripes: int = 4) -> None:
+        super().__init__()
+        self.features = nn.Sequential(_conv(3, 16), _conv(16, 32, 2), _conv(32, 48))
+        self.stripes = stripes
+        self.project = nn.Sequential(nn.Linear(48 * stripes, 64), nn.ReLU(inplace=True), nn.Linear(64, dim))
+
+    def forward(self, crops: torch.Tensor) -> torch.Tensor:
+        x = self.features((crops - 0.5) / 0.25)
+        x = F.adaptive_avg_pool2d(x, (self.stripes, 1)).flatten(1)
+        return F.normalize(self.project(x), dim=1)
+
+
+class TextEncoder(nn.Module):
+    """Token ids -> L2-normalised embedding: word vectors, a local convolution, a BiGRU and two-head
+    attention pooling (padding masked)."""
+
+    def __init__(self, vocab_size: int, dim: int = 32, hidden: int = 32, heads: int = 2) -> None:
+        super().__init__()
+        self.embed = nn.Embedding(vocab_size, hidden, padding_idx=PAD)
+        self.local = nn.Conv1d(hidden, hidden, 3, padding=1)
+        self.rnn = nn.GRU(hidden, hidden, batch_first=True, bidirectional=True)
+        self.attend = nn.Linear(2 * hidden, heads)
+        self.project = nn.Linear(2 * hidden * heads, dim)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        mask = tokens != PAD
+        x = self.embed(tokens)
+        x = x + F.relu(self.local(x.transpose(1, 2))).transpose(1, 2)
+        h, _ = self.rnn(x)
+        scores = self.attend(h).masked_fill(~mask[..., None], -1e9)
+        weights = torch.softmax(scores, dim=1)  # (N, T, heads)
+        pooled = torch.einsum("nth,ntd->nhd", weights, h).flatten(1)
+        return F.normalize(self.project(pooled), dim=1)
+
+
+class Vocabulary:
+    """Word <-> id table (0 = padding, 1 = unknown)."""
+
+    def __init__(self, words: list[str]) -> None:
+        self.words = ["<pad>", "<unk>"] + [w for w in words if w not in ("<pad>", "<unk>")]
+        self.index = {w: i for i, w in enumerate(self.words)}
+
+    def __len__(self) -> int:
+        return len(self.words)
+
+    def encode(self, texts: list[str], max_len: int = 40) -> torch.Tensor:
+        """Token ids (N, T) int64, padded to the longest text (at most ``max_len``)."""
+        ids = [[self.index.get(t, UNK) for t in tokenize(text)][:max_len] or [UNK] for text in texts]
+        out = torch.zeros(len(ids), max(len(i) for i in ids), dtype=torch.long)
+        for row, seq in enumerate(ids):
+            out[row, : len(seq)] = torch.tensor(seq)
+        return out
+
+
+def crop_batch(images: list[np.ndarray], boxes: list[np.ndarray]) -> torch.Tensor:
+    """Crops (N, 3, CROP_H, CROP_W) float in [0, 1] of ``boxes`` (x0, y0, x1, y1) from RGB uint8 images."""
+    out = np.zeros((len(boxes), CROP_H, CROP_W, 3), dtype=np.float32)
+    for i, (image, box) in enumerate(zip(images, boxes)):
+        h, w = image.shape[:2]
+        x0, y0 = int(np.clip(np.floor(box[0]), 0, w - 1)), int(np.clip(np.floor(box[1]), 0, h - 1))
+        x1, y1 = int(np.clip(np.ceil(box[2]), x0 + 1, w)), int(np.clip(np.ceil(box[3]), y0 + 1, h))
+        out[i] = cv2.resize(image[y0:y1, x0:x1], (CROP_W, CROP_H), interpolation=cv2.INTER_LINEAR) / 255.0
+    return torch.from_numpy(out).permute(0, 3, 1, 2).contiguous()
+
+
+def decode(heat: torch.Tensor, size: torch.Tensor, offset: torch.Tensor, threshold: float = 0.3,
+           max_per_image: int = 16) -> list[list[tuple[np.ndarray, float, int]]]:
+    """Per image, ``(box (4,) px, score, class index)`` for heatmap peaks above ``threshold``.
+
+    ``heat`` are logits (B, C, h, w); peaks are local maxima over 3x3 across classes.
+    """
+    prob = torch.sigmoid(heat)
+    best, cls = prob.max(dim=1)  # (B, h, w)
+    peaks = (best == F.max_pool2d(best[:, None], 3, 1, 1)[:, 0]) & (best >= threshold)
+    results = []
+    for b in range(heat.shape[0]):
+        ys, xs = torch.nonzero(peaks[b], as_tuple=True)
+        scores = best[b, ys, xs]
+        order = torch.argsort(scores, descending=True)[:max_per_image]
+        dets = []
+        for k in order.tolist():
+            y, x = int(ys[k]), int(xs[k])
+            cx = (x + 0.5 + float(offset[b, 0, y, x])) * STRIDE
+            cy = (y + 0.5 + float(offset[b, 1, y, x])) * STRIDE
+            bw = float(torch.exp(size[b, 0, y, x].clamp(-3, 4))) * STRIDE
+            bh = float(torch.exp(size[b, 1, y, x].clamp(-3, 4))) * STRIDE
+            dets.append((np.array([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2]), float(scores[k]),
+                         int(cls[b, y, x])))
+        results.append(dets)
+    return results
