@@ -110,7 +110,7 @@ class Expert:
         distance = float(np.linalg.norm(to_target))
         if distance < 1.3:
             world_velocity = world_velocity - to_target / max(distance, 1e-6) * (1.3 - distance) * 2.0
-        world_velocity = self._keep_clear(pose[:2], world_velocity, obstacles)
+        world_velocity = self._keep_clear(pose[:2], world_velocity, obstacles + self._nearby_blocks(pose[:2]))
         body_velocity = rotation(float(pose[2])).T @ world_velocity
         bearing = wrap_angle(np.arctan2(to_target[1], to_target[0]) - pose[2])
         yaw_rate = cfg.yaw_gain * bearing
@@ -145,6 +145,13 @@ class Expert:
         obstacles = [(w.position, w.radius) for w in sim.walkers]
         obstacles += [(r.pose[:2], r.radius) for name, r in sim.robots.items() if name != self.robot]
         return obstacles
+
+    def _nearby_blocks(self, position: np.ndarray, reach: float = 1.0) -> list[tuple[np.ndarray, float]]:
+        """Nearest points (as zero-radius obstacles) of the walls and furniture within ``reach`` (m)."""
+        scene = self.sim.scene
+        nearest = np.clip(position, scene._centers - scene._halves, scene._centers + scene._halves)
+        close = np.linalg.norm(nearest - position, axis=1) < reach
+        return [(point, 0.0) for point in nearest[close]]
 
     @staticmethod
     def _keep_clear(position: np.ndarray, velocity: np.ndarray, obstacles: list[tuple[np.ndarray, float]],

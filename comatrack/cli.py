@@ -1,0 +1,113 @@
+"""The ``comatrack`` command line: ``bench``, ``episodes generate`` and ``video``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+SUITE_HELP = "stt, dt, at, duel-static, duel-random or duel-competitive"
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from comatrack.sim.bench import BenchConfig, run_bench, summary_table
+
+    config = BenchConfig(suite=args.suite, split=args.split, policy=args.policy, opponent_policy=args.opponent_policy,
+                         episodes=args.episodes, workers=args.workers, out=args.out, episodes_file=args.episodes_file,
+                         seed=args.seed)
+    summary = run_bench(config, progress=not args.quiet)
+    print(summary_table([summary]), end="")
+    print(f"SR {summary['SR']:.1f}  TR {summary['TR']:.1f}  CR {summary['CR']:.1f}  (written to {args.out})")
+    return 0
+
+
+def _generate(args: argparse.Namespace) -> int:
+    from comatrack.sim.episodes import save_episodes
+    from comatrack.sim.generate import generate_episodes
+
+    episodes = generate_episodes(args.suite, args.split, args.seed, args.count, progress=not args.quiet)
+    save_episodes(episodes, args.out)
+    print(f"wrote {len(episodes)} {args.suite}/{args.split} episodes to {args.out}")
+    return 0
+
+
+def _video(args: argparse.Namespace) -> int:
+    import imageio.v2 as imageio
+
+    from comatrack.sim.bench import _make_env, BenchConfig, policy_spec
+
+    config = BenchConfig(suite=args.suite, split=args.split, policy=args.policy, episodes_file=args.episodes_file)
+    env = _make_env(config)
+    env.render_mode = "rgb_array"
+    policy = policy_spec(args.policy).factory(env, "tracker")
+    obs, info = env.reset(options={"episode_index": args.episode})
+    if callable(getattr(policy, "reset", None)):
+        policy.reset()
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    with imageio.get_writer(args.out, fps=10, macro_block_size=1) as writer:
+        writer.append_data(env.render())
+        while True:
+            obs, _, terminated, truncated, info = env.step(policy(obs, info))
+            writer.append_data(env.render())
+            if terminated or truncated:
+                break
+    env.close()
+    print(json.dumps(info["outcome"]))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _episode_source(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--suite", required=True, help=SUITE_HELP)
+    parser.add_argument("--split", default="test", choices=["train", "val", "test"])
+    parser.add_argument("--episodes-file", default=None, help="run the episodes of this JSON file instead")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="comatrack", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    bench = sub.add_parser("bench", help="run a policy over a suite and write SR/TR/CR")
+    _episode_source(bench)
+    bench.add_argument("--policy", default="expert", help="policy name (expert, gt-servo, ...)")
+    bench.add_argument("--opponent-policy", default=None, help="duel-competitive opponent (default: --policy)")
+    bench.add_argument("--episodes", type=int, default=None, help="run only the first N episodes")
+    bench.add_argument("--workers", type=int, default=1)
+    bench.add_argument("--out", default="runs/bench")
+    bench.add_argument("--seed", type=int, default=0, help="bootstrap seed of the confidence intervals")
+    bench.add_argument("--quiet", action="store_true", help="no progress bar")
+    bench.set_defaults(run=_bench)
+
+    episodes = sub.add_parser("episodes", help="episode files")
+    episodes_sub = episodes.add_subparsers(dest="episodes_command", required=True)
+    generate = episodes_sub.add_parser("generate", help="generate a suite's episodes deterministically")
+    generate.add_argument("--suite", required=True, help=SUITE_HELP)
+    generate.add_argument("--split", default="test", choices=["train", "val", "test"])
+    generate.add_argument("--seed", type=int, default=0)
+    generate.add_argument("--count", type=int, default=100)
+    generate.add_argument("--out", required=True)
+    generate.add_argument("--quiet", action="store_true")
+    generate.set_defaults(run=_generate)
+
+    video = sub.add_parser("video", help="write an episode's four views and top-down map as a video")
+    _episode_source(video)
+    video.add_argument("--episode", type=int, default=0)
+    video.add_argument("--policy", default="expert")
+    video.add_argument("--out", default="episode.mp4")
+    video.set_defaults(run=_video)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except (KeyError, ValueError, FileNotFoundError) as error:
+        message = error.args[0] if isinstance(error, KeyError) and error.args else error
+        print(f"comatrack: error: {message}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,194 @@
+"""``comatrack bench``: run a policy over a suite's episodes and write EVT-Bench metrics.
+
+Output directory: ``episodes.jsonl`` (one record per episode, appended as each ends, so a rerun resumes
+and skips what is done), ``summary.json`` and ``summary.md``. Policies are looked up by name in
+:data:`POLICIES`; packages outside sim add theirs with :func:`register_policy` (sim imports no stage).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from comatrack.sim.baselines import GTServo
+from comatrack.sim.env import TrackEnv
+from comatrack.sim.expert import Expert, ExpertConfig
+from comatrack.sim.metrics import outcome_from_dict, summarize
+from comatrack.sim.tracking import OPPONENT
+
+Policy = Callable[[Any, Any], np.ndarray]
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """How to build a policy for an env: ``factory(env, robot) -> policy`` and the sensors it needs."""
+
+    factory: Callable[[TrackEnv, str], Policy]
+    sensors: str = "all"
+    observe_segmentation: bool = False
+
+
+POLICIES: dict[str, PolicySpec] = {
+    "expert": PolicySpec(lambda env, robot: Expert(env.sim, robot, ExpertConfig(
+        follow_distance=2.25 if robot != OPPONENT else 1.25)), sensors="none"),
+    "gt-servo": PolicySpec(lambda env, robot: GTServo(), sensors="all"),
+}
+
+
+def register_policy(name: str, spec: PolicySpec) -> None:
+    """Make ``name`` available to ``comatrack bench --policy``."""
+    POLICIES[name] = spec
+
+
+def policy_spec(name: str) -> PolicySpec:
+    if name not in POLICIES:
+        raise KeyError(f"unknown policy {name!r}; valid policies: {', '.join(sorted(POLICIES))}")
+    return POLICIES[name]
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What to run: suite, split, policy names, episode count (None: all), workers and output folder."""
+
+    suite: str
+    split: str = "test"
+    policy: str = "expert"
+    opponent_policy: str | None = None
+    episodes: int | None = None
+    workers: int = 1
+    out: str = "runs/bench"
+    episodes_file: str | None = None
+    seed: int = 0
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _make_env(config: BenchConfig) -> TrackEnv:
+    spec = policy_spec(config.policy)
+    opponent_name = config.opponent_policy or config.policy
+    opponent_spec = policy_spec(opponent_name)
+    sensors = "all" if "all" in (spec.sensors, opponent_spec.sensors) else spec.sensors
+    env = TrackEnv(suite=config.suite, split=config.split, episodes=config.episodes_file, sensors=sensors,
+                   observe_segmentation=spec.observe_segmentation)
+    if config.suite == "duel-competitive":
+        env.opponent_policy_arg = opponent_spec.factory(env, OPPONENT)
+    return env
+
+
+def _init_worker(config: BenchConfig) -> None:
+    env = _make_env(config)
+    _WORKER["env"] = env
+    _WORKER["policy"] = policy_spec(config.policy).factory(env, "tracker")
+
+
+def run_episode(env: TrackEnv, policy: Policy, index: int) -> dict[str, Any]:
+    """Run episode ``index`` of ``env`` with ``policy``; returns its record for ``episodes.jsonl``."""
+    start = time.perf_counter()
+    obs, info = env.reset(options={"episode_index": index})
+    reset = getattr(policy, "reset", None)
+    if callable(reset):
+        reset()
+    while True:
+        obs, _, terminated, truncated, info = env.step(policy(obs, info))
+        if terminated or truncated:
+            break
+    return {"episode_index": index, "episode_id": info["episode_id"], **info["outcome"],
+            "reference_length": info["reference_length"], "wall_time_s": round(time.perf_counter() - start, 3)}
+
+
+def _worker_run(index: int) -> dict[str, Any]:
+    return run_episode(_WORKER["env"], _WORKER["policy"], index)
+
+
+def _done(path: Path) -> dict[int, dict[str, Any]]:
+    done: dict[int, dict[str, Any]] = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut short by an interruption: rerun that episode
+            done[int(record["episode_index"])] = record
+    return done
+
+
+def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
+    """Run (or resume) a benchmark and write its outputs; returns the summary."""
+    if config.workers < 1:
+        raise ValueError(f"workers={config.workers} must be at least 1")
+    policy_spec(config.policy)
+    if config.opponent_policy is not None:
+        policy_spec(config.opponent_policy)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "episodes.jsonl"
+    probe = TrackEnv(suite=config.suite, split=config.split, episodes=config.episodes_file, sensors="none")
+    total = len(probe.episodes) if config.episodes is None else min(config.episodes, len(probe.episodes))
+    probe.close()
+    done = _done(log)
+    todo = [i for i in range(total) if i not in done]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, initial=total - len(todo), desc=f"{config.policy} on {config.suite}/{config.split}",
+                   unit="ep")
+    with log.open("a") as handle:
+        def record(result: dict[str, Any]) -> None:
+            handle.write(json.dumps(result) + "\n")
+            handle.flush()
+            done[result["episode_index"]] = result
+            if bar is not None:
+                bar.update(1)
+
+        if config.workers == 1 or len(todo) <= 1:
+            _init_worker(config)
+            try:
+                for index in todo:
+                    record(_worker_run(index))
+            finally:
+                _WORKER.pop("env").close()
+        else:
+            context = multiprocessing.get_context("spawn")
+            with context.Pool(config.workers, initializer=_init_worker, initargs=(config,)) as pool:
+                for result in pool.imap_unordered(_worker_run, todo):
+                    record(result)
+    if bar is not None:
+        bar.close()
+    records = [done[i] for i in range(total)]
+    return write_summary(config, records, out)
+
+
+def write_summary(config: BenchConfig, records: list[dict[str, Any]], out: Path) -> dict[str, Any]:
+    outcomes = [outcome_from_dict(r) for r in records]
+    metrics = summarize(outcomes, [int(r["reference_length"]) for r in records], seed=config.seed)
+    summary = {"suite": config.suite, "split": config.split, "policy": config.policy,
+               "opponent_policy": config.opponent_policy or (config.policy if config.suite.startswith("duel") else None),
+               **metrics}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "summary.md").write_text(summary_table([summary]))
+    return summary
+
+
+def summary_table(summaries: list[dict[str, Any]]) -> str:
+    """A Markdown table of summaries (one row each) with 95 % intervals."""
+    def cell(s: dict[str, Any], key: str) -> str:
+        low, high = s[f"{key}_ci"]
+        return f"{s[key]:.1f} [{low:.1f}, {high:.1f}]"
+
+    lines = ["| suite | split | policy | episodes | SR | TR | CR | scene contact | robot contact |",
+             "|---|---|---|---:|---|---|---|---:|---:|"]
+    for s in summaries:
+        lines.append(f"| {s['suite']} | {s['split']} | {s['policy']} | {s['episodes']} | {cell(s, 'SR')} | "
+                     f"{cell(s, 'TR')} | {cell(s, 'CR')} | {s['scene_contact_rate']:.1f} | {s['robot_contact_rate']:.1f} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,140 @@
+"""Gymnasium and PettingZoo environments, determinism, action handling, the expert and gt-servo."""
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+import comatrack.sim  # noqa: F401  (registers comatrack/Track-v0)
+from comatrack.contract import Observation
+from comatrack.sim.baselines import GTServo
+from comatrack.sim.duel import DuelEnv
+from comatrack.sim.env import TrackEnv
+
+
+def test_check_env(stt_episode):
+    env = gymnasium.make("comatrack/Track-v0", suite="stt", split="val", episodes=[stt_episode],
+                         image_size=(48, 32), max_steps=30)
+    check_env(env.unwrapped, skip_render_check=True)
+    env.close()
+
+
+def _log(env, seed, steps=60):
+    obs, info = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    log = [obs["rgb"].tobytes(), obs["lidar"].tobytes()]
+    for _ in range(steps):
+        obs, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, 3))
+        log += [obs["rgb"].tobytes(), obs["lidar"].tobytes(), obs["odometry"].tobytes(), repr(reward),
+                repr(info["step_record"]), info["target_pose"].tobytes()]
+        if terminated or truncated:
+            break
+    return log
+
+
+def test_same_seed_same_episode_log_bit_for_bit(dt_episode):
+    env = TrackEnv(suite="dt", split="val", episodes=[dt_episode], image_size=(48, 32), odometry_noise=0.02)
+    first, second = _log(env, seed=4), _log(env, seed=4)
+    other = TrackEnv(suite="dt", split="val", episodes=[dt_episode], image_size=(48, 32), odometry_noise=0.02)
+    assert first == second == _log(other, seed=4)
+    assert _log(env, seed=5) != first
+    env.close()
+    other.close()
+
+
+def test_observation_converts_to_the_contract(stt_episode):
+    env = TrackEnv(suite="stt", split="val", episodes=[stt_episode], image_size=(64, 48), observe_segmentation=True)
+    obs, info = env.reset(seed=0)
+    observation = Observation.from_dict(obs)
+    assert set(observation.images) == {"front", "left", "rear", "right"}
+    assert observation.images["front"].shape == (48, 64, 3)
+    assert observation.segmentation["front"].shape == (48, 64)
+    # the target stands ahead of the robot at the start: its pixels are in the front mask
+    assert np.count_nonzero(observation.segmentation["front"] == info["target_seg_id"]) > 0
+    # project the target's true floor point: it falls inside its mask's columns
+    from comatrack.geometry import world_to_body
+
+    local = world_to_body(info["target_pose"][:2], info["robot_pose"])
+    uv, depth = observation.cameras["front"].project(np.r_[local, 1.0][None])
+    cols = np.flatnonzero(np.any(observation.segmentation["front"] == info["target_seg_id"], axis=0))
+    assert depth[0] > 0 and cols.min() - 2 <= uv[0, 0] <= cols.max() + 2
+    assert np.all(observation.lidar > 0) and np.all(observation.lidar <= observation.lidar_max_range)
+    env.close()
+
+
+def test_actions_nan_raises_and_out_of_range_is_clipped(stt_episode):
+    env = TrackEnv(suite="stt", split="val", episodes=[stt_episode], sensors="none", metric_source="analytic")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.array([np.nan, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(2))
+    env.step(np.array([50.0, 0.0, 0.0]))
+    assert env.sim.robots["tracker"].velocity[0] == pytest.approx(0.4)  # clipped to 1, then accel-limited
+    env.close()
+
+
+def test_expert_follows_an_stt_episode(stt_episode):
+    env = TrackEnv(suite="stt", split="val", episodes=[stt_episode], sensors="none")
+    env.reset(seed=0)
+    expert = env.expert()
+    while True:
+        step = expert.act()
+        assert step.waypoints.shape == (5, 3)
+        _, _, terminated, truncated, info = env.step(step.action)
+        if terminated or truncated:
+            break
+    assert info["outcome"]["success"], info["outcome"]
+    env.close()
+
+
+def test_gt_servo_runs_and_needs_segmentation(stt_episode):
+    env = TrackEnv(suite="stt", split="val", episodes=[stt_episode], image_size=(64, 48), max_steps=20)
+    obs, info = env.reset(seed=0)
+    policy = GTServo()
+    action = policy(obs, info)
+    assert action.shape == (3,) and np.all(np.abs(action) <= 1)
+    with pytest.raises(ValueError, match="segmentation"):
+        policy(obs, {"target_seg_id": 1})
+    env.close()
+
+
+def test_render_rgb_array(stt_episode):
+    env = TrackEnv(suite="stt", split="val", episodes=[stt_episode], render_mode="rgb_array", image_size=(64, 48))
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
+    env.close()
+
+
+def test_duel_parallel_api_and_seed(duel_episode):
+    make = lambda: DuelEnv(suite="duel-random", split="val", episodes=[duel_episode], image_size=(32, 24),  # noqa: E731
+                           max_steps=25)
+    env = make()
+    parallel_api_test(env, num_cycles=30)
+    env.close()
+    parallel_seed_test(make, num_cycles=15)
+
+
+def test_competitive_opponent_policy_is_called(duel_episode):
+    from dataclasses import replace
+
+    from comatrack.sim.episodes import OpponentSpec
+
+    episode = replace(duel_episode, suite="duel-competitive",
+                      opponent=OpponentSpec(duel_episode.opponent.start, "competitive"))
+    calls = []
+
+    def opponent(obs, info):
+        calls.append(info["robot_pose"])
+        return np.array([-0.5, 0.0, 0.0])
+
+    env = TrackEnv(suite="duel-competitive", split="val", episodes=[episode], image_size=(32, 24),
+                   opponent_policy=opponent, max_steps=5)
+    env.reset(seed=0)
+    start = env.sim.robots["opponent"].pose.copy()
+    for _ in range(3):
+        env.step(np.zeros(3))
+    assert len(calls) == 3 and not np.allclose(env.sim.robots["opponent"].pose, start)
+    env.close()
