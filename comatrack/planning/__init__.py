@@ -1,1 +1,7 @@
-"""Planning: waypoint proposers, the MPC safety filter and the controller (never imports sim)."""
+"""Planning: waypoint proposers, the MPC safety filter and the controller (never imports sim).
+
+Importing this package registers ``proposer``/``pursuit``, ``ibvs``, ``flow``; ``safety``/``mpc``,
+``none``; ``controller``/``velocity``.
+"""
+
+from comatrack.planning import controller, mpc, passthrough  # noqa: F401  (registration)

@@ -15,7 +15,10 @@ normals ``n_j = dg_j/dp`` come from casadi Jacobians of the same symbols. Keep-o
 the opponent's predicted centre ``c + v t_k`` with radius ``r_opp + ROBOT_RADIUS + margin`` inflated by
 ``covariance_scale`` times the standard deviation of the predicted position (largest eigenvalue), and
 the ``n_obstacle_points`` lidar points nearest the reference pose with radius ``ROBOT_RADIUS + margin``.
-A tangent half-space excludes the whole disc, so the linearised keep-out is conservative.
+Each disc is linearised at the reference pose, unless the straight line from the robot to that pose
+crosses the disc: then at the robot's start, so the half-space keeps the robot on its own side.
+A tangent half-space excludes the whole disc, so the linearised keep-out is conservative; the QP's radii
+also carry a small ``backoff`` that absorbs the error of the linearised dynamics.
 
 After each QP the velocities are rolled out through the nonlinear model; the plan is certified only if
 the QP solved, the largest slack is at most ``max_slack`` and the rollout keeps every keep-out radius
@@ -78,15 +81,17 @@ class MPCConfig:
     """``w_p``: cost of leaving the proposed waypoint positions (1/m^2)."""
     weight_heading: float = 0.1
     """``w_th``: cost of leaving the proposed headings (1/rad^2)."""
-    slack_linear: float = 1000.0
+    slack_linear: float = 100.0
     """``rho_1``: L1 (exact) keep-out slack penalty (1/m)."""
     slack_quadratic: float = 100.0
     """``rho_2``: L2 slack penalty (1/m^2); > 0 keeps the QP strictly convex."""
+    backoff: float = 0.01
+    """The QP's keep-out radii exceed the certified ones by this (m), absorbing linearisation error."""
     max_slack: float = 0.01
     """Largest slack (m) still certified; above it the fallback runs."""
     clearance_tolerance: float = 1e-3
     """Allowed violation of a keep-out radius by the nonlinear rollout (m)."""
-    sqp_iterations: int = 4
+    sqp_iterations: int = 6
     """Most QP solves per call, each re-linearised at the last iterate; the certified iterate of least
     tracking cost is kept."""
     sqp_tolerance: float = 1e-3
@@ -106,7 +111,7 @@ class MPCConfig:
         for name in ("dt", "robot_radius", "obstacle_range", "slack_linear", "slack_quadratic", "eps_abs", "sqp_tolerance",
                      "weight_position", "weight_heading"):
             _checks.positive(name, getattr(self, name))
-        for name in ("replan_dt", "margin", "covariance_scale", "max_inflation", "max_slack",
+        for name in ("replan_dt", "margin", "backoff", "covariance_scale", "max_inflation", "max_slack",
                      "clearance_tolerance", "eps_rel"):
             _checks.non_negative(name, getattr(self, name))
         if self.replan_dt > self.dt:
@@ -123,8 +128,10 @@ class Linearization:
     ``u_prop`` (H, 3) proposed velocities, ``x_prop`` (H, 3) proposed poses (heading unwrapped);
     ``x_bar`` (H+1, 3) / ``u_bar`` (H, 3) the linearisation point (``x_bar[0] = 0``); ``v0`` (3,) the
     current velocity (clipped to the bounds). Keep-out rows ``j`` (R = H * (1 + n_obstacle_points)):
-    ``row_step`` (R,) the step ``k`` in 1..H they constrain, ``centres`` (R, 2) m, ``radii`` (R,) m,
-    ``active`` (R,) bool (inactive rows are unconstrained).
+    ``row_step`` (R,) the step ``k`` in 1..H they constrain, ``centres`` (R, 2) m, ``radii`` (R,) m
+    (including ``backoff``), ``active`` (R,) bool (inactive rows are unconstrained), ``anchors`` (R, 2) the
+    point where each row's distance is linearised: the reference pose, or the robot's start when the
+    straight line from the start to the reference pose crosses the disc (the reference "tunnelled").
     """
 
     u_prop: np.ndarray
@@ -136,18 +143,21 @@ class Linearization:
     centres: np.ndarray
     radii: np.ndarray
     active: np.ndarray
+    anchors: np.ndarray
 
 
 @dataclass(frozen=True)
 class QPSolution:
     """OSQP's answer: ``u`` (H, 3), ``x`` (H, 3) linearised poses, ``slack`` (R,), OSQP status string,
-    solve time (s, OSQP's own ``solve_time`` plus polish)."""
+    solve time (s, OSQP's own ``solve_time`` plus polish), ADMM iterations and rho updates."""
 
     u: np.ndarray
     x: np.ndarray
     slack: np.ndarray
     status: str
     solve_time: float
+    iterations: int = 0
+    rho_updates: int = 0
 
 
 def keepout_function() -> ca.Function:
@@ -343,24 +353,25 @@ class MPCSafetyFilter:
         H, R = self.config.horizon, self.n_rows
         return Linearization(np.zeros((H, 3)), np.zeros((H, 3)), np.zeros((H + 1, 3)), np.zeros((H, 3)),
                              np.zeros(3), self._row_step.copy(), np.full((R, 2), 1e3), np.zeros(R),
-                             np.zeros(R, dtype=bool))
+                             np.zeros(R, dtype=bool), np.zeros((R, 2)))
 
     def _qp_data_function(self) -> ca.Function:
         """casadi Function ``theta -> (A data in CSC order, dynamics offsets d (3H), keep-out rhs (R))``.
 
-        ``theta`` packs ``x_bar[1:]`` (3H), ``u_bar`` (3H), keep-out centres (2R), radii (R) and the
-        active mask (R). ``A_k, B_k`` are casadi Jacobians of :func:`casadi_step`, the keep-out normals
+        ``theta`` packs ``x_bar[1:]`` (3H), ``u_bar`` (3H), keep-out anchors (2R), centres (2R), radii (R)
+        and the active mask (R). ``A_k, B_k`` are casadi Jacobians of :func:`casadi_step`, the keep-out normals
         Jacobians of :func:`keepout_function`; inactive rows get zero normals (if_else, no NaN leaks).
         """
         cfg = self.config
         H, R = cfg.horizon, self.n_rows
         step, keepout = casadi_step(cfg.dt), keepout_function()
-        theta = ca.SX.sym("theta", 6 * H + 4 * R)
+        theta = ca.SX.sym("theta", 6 * H + 6 * R)
         xb = ca.reshape(theta[:3 * H], 3, H)
         ub = ca.reshape(theta[3 * H:6 * H], 3, H)
-        centres = ca.reshape(theta[6 * H:6 * H + 2 * R], 2, R)
-        radii = theta[6 * H + 2 * R:6 * H + 3 * R]
-        active = theta[6 * H + 3 * R:]
+        anchors = ca.reshape(theta[6 * H:6 * H + 2 * R], 2, R)
+        centres = ca.reshape(theta[6 * H + 2 * R:6 * H + 4 * R], 2, R)
+        radii = theta[6 * H + 4 * R:6 * H + 5 * R]
+        active = theta[6 * H + 5 * R:]
         xs, us = ca.SX.sym("x", 3), ca.SX.sym("u", 3)
         nxt = step(xs, us)
         jac = ca.Function("step_jacobians", [xs, us], [nxt, ca.jacobian(nxt, xs), ca.jacobian(nxt, us)])
@@ -375,8 +386,7 @@ class MPCSafetyFilter:
             b_blocks += [-jb[i, j] for i in range(3) for j in range(3)]
         ko_values, ko_rhs = [], []
         for j in range(R):
-            k = int(self._row_step[j])
-            pb = xb[:2, k - 1]
+            pb = anchors[:, j]
             g, dg = g_fun(pb, centres[:, j])
             n0, n1 = ca.if_else(active[j], dg[0], 0), ca.if_else(active[j], dg[1], 0)
             ko_values += [n0, n1, ca.SX(1.0)]
@@ -392,8 +402,8 @@ class MPCSafetyFilter:
     def _parameters(self, lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``q``, A's data (CSC order), ``l``, ``u`` of the QP for one linearisation."""
         H = self.config.horizon
-        theta = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), lin.centres.reshape(-1),
-                                lin.radii, lin.active.astype(float)])
+        theta = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), lin.anchors.reshape(-1),
+                                lin.centres.reshape(-1), lin.radii, lin.active.astype(float)])
         A_data, d, ko_rhs = self._qp_data(theta)
         lo, hi = self._lo.copy(), self._hi.copy()
         d = np.asarray(d).reshape(-1)
@@ -413,7 +423,7 @@ class MPCSafetyFilter:
         vmax = np.tile(np.asarray(cfg.max_speed, float), H)
         dv = np.tile(np.asarray(cfg.max_accel, float) * cfg.dt, H)
         self._lo = np.concatenate([np.zeros(3 * H), np.full(R, -np.inf), -vmax, -dv, np.zeros(R)])
-        self._hi = np.concatenate([np.zeros(3 * H), np.full(R, np.inf), vmax, dv, np.full(R, np.inf)])
+        self._hi = np.concatenate([np.zeros(3 * H), np.full(R, np.inf), vmax, dv, np.full(R, cfg.max_slack)])
         wu = np.asarray(cfg.weight_velocity, float)
         wx = np.array([cfg.weight_position, cfg.weight_position, cfg.weight_heading])
         self._q = np.concatenate([np.tile(-2.0 * wx, H), np.tile(-2.0 * wu, H), np.full(R, cfg.slack_linear)])
@@ -448,7 +458,7 @@ class MPCSafetyFilter:
         base = np.arange(H) * (1 + M)
         if obstacles.opponent is not None:
             c, r = predicted_opponent(obstacles.opponent, np.arange(1, H + 1) * cfg.dt, cfg)
-            centres[base], radii[base], active[base] = c, r, True
+            centres[base], radii[base], active[base] = c, r + cfg.backoff, True
         points = _finite_points(obstacles.points)
         if len(points):
             dist = np.linalg.norm(points[None, :, :] - x_bar[1:, None, :2], axis=2)  # (H, P)
@@ -456,18 +466,22 @@ class MPCSafetyFilter:
             nearest = np.argsort(dist, axis=1)[:, :n]  # nearest first, so in-range ones form a prefix
             keep = np.take_along_axis(dist, nearest, axis=1) <= cfg.obstacle_range
             rows = (base[:, None] + 1 + np.arange(n)[None, :])[keep]
-            centres[rows], radii[rows], active[rows] = points[nearest[keep]], cfg.robot_radius + cfg.margin, True
-        # a reference pose on a centre has no normal: nudge it toward the robot's start (or backwards)
-        pb = x_bar[self._row_step, :2]
-        gap = pb - centres
-        bad = active & (np.linalg.norm(gap, axis=1) < 1e-6)
+            centres[rows], active[rows] = points[nearest[keep]], True
+            radii[rows] = cfg.robot_radius + cfg.margin + cfg.backoff
+        anchors = x_bar[self._row_step, :2].copy()
+        # tunnelling: the segment start -> reference pose meets the disc; linearise at the start instead
+        along = np.clip(np.einsum("ri,ri->r", centres, anchors) / np.maximum(np.einsum("ri,ri->r", anchors, anchors),
+                                                                               1e-12), 0.0, 1.0)
+        crossing = active & (np.linalg.norm(along[:, None] * anchors - centres, axis=1) < radii)
+        anchors[crossing] = 0.0
+        # an anchor on a centre has no normal: step off it toward the start (or backwards)
+        bad = active & (np.linalg.norm(anchors - centres, axis=1) < 1e-6)
         if np.any(bad):
             away = -centres[bad]
             norm = np.linalg.norm(away, axis=1, keepdims=True)
             away = np.where(norm > 1e-6, away / np.maximum(norm, 1e-12), np.array([[-1.0, 0.0]]))
-            centres = centres.copy()
-            centres[bad] -= 1e-4 * away
-        return Linearization(u_prop, x_prop, x_bar, u_bar, v0, self._row_step.copy(), centres, radii, active)
+            anchors[bad] = centres[bad] + 1e-3 * away
+        return Linearization(u_prop, x_prop, x_bar, u_bar, v0, self._row_step.copy(), centres, radii, active, anchors)
 
     def solve_qp(self, lin: Linearization) -> QPSolution:
         """Update the QP's parameters to ``lin``, warm-start from the linearisation point, solve with OSQP."""
@@ -476,7 +490,7 @@ class MPCSafetyFilter:
         self._solver.update(q=q, l=lo, u=hi, Ax=A_data)
         guess = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), np.zeros(self.n_rows)])
         self._solver.warm_start(x=guess)
-        result = self._solver.solve()
+        result = self._solver.solve(raise_error=False)
         z = np.asarray(result.x, dtype=float)
         status = str(result.info.status)
         if z.shape != (self.n_var,) or not np.all(np.isfinite(z)):
@@ -484,6 +498,7 @@ class MPCSafetyFilter:
         return QPSolution(
             u=z[3 * H:6 * H].reshape(H, 3), x=z[:3 * H].reshape(H, 3), slack=z[6 * H:], status=status,
             solve_time=float(result.info.solve_time) + float(result.info.polish_time),
+            iterations=int(result.info.iter), rho_updates=int(result.info.rho_updates),
         )
 
     # ----------------------------------------------------------------------------------------------
@@ -529,12 +544,11 @@ class MPCSafetyFilter:
             lin = self.linearize(w, state, obstacles, u_bar)
             sol = self.solve_qp(lin)
             info.update(iterations=iteration + 1, status=sol.status, solve_time=info["solve_time"] + sol.solve_time)
-            if sol.status not in ("solved", "solved inaccurate") or not np.all(np.isfinite(sol.u)):
-                info["reason"] = f"OSQP status {sol.status!r}"
-                break
-            slack = float(np.max(sol.slack, initial=0.0))
-            if slack > cfg.max_slack:
-                info["reason"] = f"keep-out slack {slack:.3f} m > max_slack"
+            slack = float(np.max(sol.slack, initial=0.0)) if np.all(np.isfinite(sol.slack)) else np.inf
+            if sol.status not in ("solved", "solved inaccurate") or not np.all(np.isfinite(sol.u)) \
+                    or slack > cfg.max_slack + 1e-6:
+                info["reason"] = f"OSQP status {sol.status!r}" if sol.status not in ("solved", "solved inaccurate") \
+                    else f"keep-out slack {slack:.3f} m > max_slack"
                 break
             u = project_velocities(sol.u, lin.v0, cfg)  # removes solver-tolerance excursions only
             poses = rollout(u, cfg.dt)

@@ -26,6 +26,7 @@ class IpoptReference:
         X, U, S = ca.SX.sym("X", 3, H), ca.SX.sym("U", 3, H), ca.SX.sym("S", R)
         Xb, Ub = ca.SX.sym("Xb", 3, H), ca.SX.sym("Ub", 3, H)
         C, radius, active = ca.SX.sym("C", 2, R), ca.SX.sym("radius", R), ca.SX.sym("active", R)
+        anchor = ca.SX.sym("anchor", 2, R)
         v0, Up, Xp = ca.SX.sym("v0", 3), ca.SX.sym("Up", 3, H), ca.SX.sym("Xp", 3, H)
         step = casadi_step(cfg.dt)
         wu = ca.DM(list(cfg.weight_velocity))
@@ -51,7 +52,7 @@ class IpoptReference:
             ubg += dv
         for j in range(R):
             k = int(row_step[j]) - 1
-            pb = Xb[:2, k]
+            pb = anchor[:, j]
             gap = pb - C[:, j]
             dist = ca.norm_2(gap)
             linear = dist + ca.dot(gap / dist, X[:2, k] - pb) + S[j] - radius[j]
@@ -60,14 +61,14 @@ class IpoptReference:
             ubg.append(np.inf)
         cost += cfg.slack_linear * ca.sum1(S) + cfg.slack_quadratic * ca.sumsqr(S)
         z = ca.vertcat(ca.vec(X), ca.vec(U), S)
-        p = ca.vertcat(ca.vec(Xb), ca.vec(Ub), ca.vec(C), radius, active, v0, ca.vec(Up), ca.vec(Xp))
+        p = ca.vertcat(ca.vec(Xb), ca.vec(Ub), ca.vec(C), radius, active, v0, ca.vec(Up), ca.vec(Xp), ca.vec(anchor))
         nlp = {"x": z, "p": p, "f": cost, "g": ca.vertcat(*constraints)}
         options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": tol,
                    "ipopt.max_iter": 200}
         self._solver = ca.nlpsol("mpc_reference", "ipopt", nlp, options)
         vmax = np.tile(np.asarray(cfg.max_speed, float), H)
         self._lbx = np.concatenate([np.full(3 * H, -np.inf), -vmax, np.zeros(R)])
-        self._ubx = np.concatenate([np.full(3 * H, np.inf), vmax, np.full(R, np.inf)])
+        self._ubx = np.concatenate([np.full(3 * H, np.inf), vmax, np.full(R, cfg.max_slack)])
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
 
     def solve(self, lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
@@ -75,7 +76,8 @@ class IpoptReference:
         H = self.config.horizon
         # casadi vec() is column-major: a (3, H) symbol takes the (H, 3) arrays row by row
         p = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), lin.centres.reshape(-1), lin.radii,
-                            lin.active.astype(float), lin.v0, lin.u_prop.reshape(-1), lin.x_prop.reshape(-1)])
+                            lin.active.astype(float), lin.v0, lin.u_prop.reshape(-1), lin.x_prop.reshape(-1),
+                            lin.anchors.reshape(-1)])
         x0 = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), np.zeros(self.n_rows)])
         out = self._solver(x0=x0, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
         z = np.asarray(out["x"]).reshape(-1)

@@ -1,0 +1,235 @@
+"""MPC safety filter: OSQP vs ipopt, keep-out guarantee, fallback chain, minimal invasiveness."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from comatrack.contract import MAX_ACCEL, MAX_SPEED, ROBOT_RADIUS, CertifiedPlan, Obstacles, OpponentBelief, RobotState
+from comatrack.planning.kinematics import (
+    brake_velocities, casadi_step, lidar_points, rollout, shift_velocities, waypoints_to_velocities,
+)
+from comatrack.planning.mpc import MPCConfig, MPCSafetyFilter
+from comatrack.planning.mpc_reference import IpoptReference
+from comatrack.planning.passthrough import PassthroughFilter
+from comatrack.registry import build, names
+
+VMAX = np.array(MAX_SPEED)
+CFG = MPCConfig()
+
+
+@pytest.fixture(scope="module")
+def mpc() -> MPCSafetyFilter:
+    return MPCSafetyFilter(CFG)
+
+
+@pytest.fixture(scope="module")
+def reference() -> IpoptReference:
+    return IpoptReference(CFG)
+
+
+def conflict_instance(rng: np.random.Generator, n_points: int = 0):
+    """A smooth proposal and an opponent placed (with noise) where the proposal will be at some step."""
+    v = np.array([rng.uniform(0.0, 1.8), rng.uniform(-0.5, 0.5), rng.uniform(-1.0, 1.0)])
+    u = np.clip(v + np.cumsum(rng.normal(0.0, 0.3, (5, 3)), axis=0), -VMAX, VMAX)
+    waypoints = rollout(u)
+    k = int(rng.integers(1, 6))
+    opp_vel = rng.uniform(-1.0, 1.0, 2)
+    opp_pos = waypoints[k - 1, :2] + rng.normal(0.0, 0.2, 2) - opp_vel * 0.2 * k
+    opponent = OpponentBelief(opp_pos, opp_vel, np.diag(rng.uniform(0.0, 0.02, 4)), True, 0)
+    points = rng.uniform(-4.0, 4.0, (n_points, 2))
+    return waypoints, RobotState(v), Obstacles(opponent, points)
+
+
+def opponent_clearance(velocities: np.ndarray, opponent: OpponentBelief, config: MPCConfig) -> np.ndarray:
+    """Independent check: distance of the rolled-out plan to the predicted opponent, minus the safety radius."""
+    t = np.arange(1, 6) * config.dt
+    poses = np.zeros((6, 3))
+    for k in range(5):  # Euler-midpoint model written out again
+        vx, vy, wz = velocities[k]
+        heading = poses[k, 2] + 0.5 * config.dt * wz
+        poses[k + 1, 0] = poses[k, 0] + config.dt * (np.cos(heading) * vx - np.sin(heading) * vy)
+        poses[k + 1, 1] = poses[k, 1] + config.dt * (np.sin(heading) * vx + np.cos(heading) * vy)
+        poses[k + 1, 2] = poses[k, 2] + config.dt * wz
+    centres = opponent.position + t[:, None] * opponent.velocity
+    cov = opponent.covariance
+    std = np.array([np.sqrt(np.linalg.eigvalsh(cov[:2, :2] + ti * (cov[:2, 2:] + cov[2:, :2]) + ti**2 * cov[2:, 2:])[-1])
+                    for ti in t])
+    radius = opponent.radius + config.robot_radius + config.margin + np.minimum(config.covariance_scale * std,
+                                                                                config.max_inflation)
+    return np.linalg.norm(poses[1:, :2] - centres, axis=1) - radius
+
+
+def test_registry_names() -> None:
+    assert {"mpc", "none"} <= set(names("safety"))
+    assert isinstance(build("safety", "mpc"), MPCSafetyFilter)
+    assert "velocity" in names("controller")
+
+
+def test_casadi_model_matches_numpy_rollout_and_inverse() -> None:
+    rng = np.random.default_rng(0)
+    step = casadi_step(0.2)
+    u = rng.uniform(-1, 1, (5, 3)) * VMAX
+    x = np.zeros(3)
+    for k in range(5):
+        x = np.asarray(step(x, u[k])).ravel()
+    assert np.allclose(x, rollout(u, wrap=False)[-1], atol=1e-12)
+    assert np.allclose(waypoints_to_velocities(rollout(u)), u, atol=1e-9)
+
+
+def test_shift_brake_and_lidar_helpers() -> None:
+    u = np.array([[1.0, 0, 0], [2.0, 0, 0], [2.0, 0, 0], [0.0, 0, 0], [0.0, 0, 0]])
+    assert np.allclose(shift_velocities(u, 0.1, 0.2)[:, 0], [1.5, 2.0, 1.0, 0.0, 0.0])
+    brake = brake_velocities(np.array([1.0, -0.5, 2.0]), 5, 0.2)
+    assert np.allclose(brake[0], [1.0 - 0.8, 0.0, 2.0 - 1.6]) and np.all(brake[2:] == 0)
+    pts = lidar_points(np.array([1.0, 5.0, np.nan]), np.array([0.0, np.pi / 2, 1.0]), max_range=5.0)
+    assert np.allclose(pts, [[1.0, 0.0]])
+
+
+@pytest.mark.parametrize("n_points", [0, 30])
+def test_osqp_matches_ipopt_on_random_instances(mpc: MPCSafetyFilter, reference: IpoptReference, n_points: int) -> None:
+    rng = np.random.default_rng(10 + n_points)
+    solved = moved = 0
+    for _ in range(40):
+        waypoints, state, obstacles = conflict_instance(rng, n_points)
+        lin = mpc.linearize(waypoints, state, obstacles)
+        ours = mpc.solve_qp(lin)
+        u_ref, x_ref, s_ref, ok = reference.solve(lin)
+        assert ok == (ours.status == "solved")  # both find the same instances infeasible
+        if not ok:
+            continue
+        solved += 1
+        assert np.max(np.abs(ours.u - u_ref)) < 1e-3
+        assert np.max(np.abs(ours.x - x_ref)) < 1e-3
+        assert np.max(np.abs(ours.slack - s_ref)) < 1e-3
+        moved += np.max(np.abs(ours.u - lin.u_bar)) > 1e-2
+    assert solved >= 10 and moved >= 8  # keep-out constraints were active, not a copy of the proposal
+
+
+def test_certified_plan_keeps_radius_whenever_feasible(mpc: MPCSafetyFilter, reference: IpoptReference) -> None:
+    rng = np.random.default_rng(3)
+    feasible = feasible_certified = certified = 0
+    for _ in range(60):
+        waypoints, state, obstacles = conflict_instance(rng)
+        mpc.reset()
+        plan = mpc.certify(waypoints, state, obstacles)
+        # feasibility of the first QP, decided by the independent solver
+        _, _, _, ok = reference.solve(mpc.linearize(waypoints, state, obstacles))
+        feasible += ok
+        feasible_certified += ok and plan.success
+        if plan.success:
+            certified += 1
+            assert plan.source == "qp"
+            assert np.min(opponent_clearance(plan.velocities, obstacles.opponent, CFG)) >= -CFG.clearance_tolerance
+            assert np.all(np.abs(plan.velocities) <= VMAX + 1e-9)
+            steps = np.diff(np.vstack([state.velocity, plan.velocities]), axis=0)
+            assert np.all(np.abs(steps) <= np.array(MAX_ACCEL) * CFG.dt + 1e-6)
+            assert np.allclose(plan.waypoints, rollout(plan.velocities), atol=1e-9)
+        else:
+            assert plan.source in ("previous", "brake")
+    # the SQP can lose a feasible instance to linearisation error (then it falls back, never certifies
+    # an unsafe plan); on these adversarial instances that is rare
+    assert feasible >= 20 and feasible_certified >= 0.9 * feasible
+
+
+def test_keeps_clear_of_lidar_points(mpc: MPCSafetyFilter) -> None:
+    # a wall across the path at x = 1.5 m: the straight 2 m/s proposal would run through it
+    wall = np.column_stack([np.full(31, 1.5), np.linspace(-1.5, 1.5, 31)])
+    proposal = rollout(np.tile([2.0, 0.0, 0.0], (5, 1)))
+    mpc.reset()
+    plan = mpc.certify(proposal, RobotState(np.array([2.0, 0.0, 0.0])), Obstacles(None, wall))
+    assert plan.success
+    dist = np.min(np.linalg.norm(plan.waypoints[:, None, :2] - wall[None], axis=2), axis=1)
+    assert np.all(dist >= ROBOT_RADIUS + CFG.margin - CFG.clearance_tolerance)
+    assert plan.waypoints[-1, 0] <= 1.5 - ROBOT_RADIUS - CFG.margin + CFG.clearance_tolerance
+
+
+def test_safe_plan_is_returned_unchanged(mpc: MPCSafetyFilter) -> None:
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        v = rng.uniform(-0.5, 0.5, 3) * VMAX
+        u = np.clip(v + np.cumsum(rng.uniform(-0.1, 0.1, (5, 3)), axis=0) * VMAX, -VMAX, VMAX)
+        proposal = rollout(u)
+        far = OpponentBelief(np.array([6.0, 6.0]), np.zeros(2), np.eye(4) * 0.01, True, 0)
+        points = np.array([[-5.0, 5.0], [5.0, -5.5]])
+        mpc.reset()
+        plan = mpc.certify(proposal, RobotState(v), Obstacles(far, points))
+        assert plan.success and plan.source == "qp"
+        assert np.allclose(plan.velocities, u, atol=1e-5)
+        assert np.allclose(plan.waypoints, proposal, atol=1e-5)
+        assert plan.correction < 1e-4 and plan.slack < 1e-6
+
+
+def _head_on():
+    """Robot at full speed toward an opponent 0.8 m ahead coming at it: no plan keeps the radius."""
+    state = RobotState(np.array([2.0, 0.0, 0.0]))
+    proposal = rollout(np.tile([2.0, 0.0, 0.0], (5, 1)))
+    opponent = OpponentBelief(np.array([0.8, 0.0]), np.array([-1.5, 0.0]), np.eye(4) * 1e-4, True, 0)
+    return proposal, state, Obstacles(opponent, np.zeros((0, 2)))
+
+
+def test_infeasible_instance_brakes_without_success(mpc: MPCSafetyFilter) -> None:
+    mpc.reset()
+    plan = mpc.certify(*_head_on())
+    assert not plan.success and plan.source == "brake"
+    assert "infeasible" in mpc.last_info["reason"]
+    assert np.allclose(plan.velocities, brake_velocities(np.array([2.0, 0, 0]), 5, 0.2))
+
+
+def test_fallback_uses_previous_plan_when_still_clear(mpc: MPCSafetyFilter) -> None:
+    mpc.reset()
+    state = RobotState(np.array([1.0, 0.0, 0.0]))
+    first = mpc.certify(rollout(np.tile([1.0, 0.0, 0.2], (5, 1))), state, Obstacles(None, np.zeros((0, 2))))
+    assert first.success
+    bad = np.full((5, 3), np.nan)  # the proposer produced garbage: the QP cannot even be posed
+    plan = mpc.certify(bad, state, Obstacles(None, np.zeros((0, 2))))
+    assert not plan.success and plan.source == "previous"
+    assert np.allclose(plan.velocities, shift_velocities(first.velocities, CFG.replan_dt, CFG.dt))
+
+
+def test_previous_plan_rejected_when_no_longer_clear(mpc: MPCSafetyFilter) -> None:
+    mpc.reset()
+    state = RobotState(np.array([1.0, 0.0, 0.0]))
+    mpc.certify(rollout(np.tile([1.0, 0.0, 0.0], (5, 1))), state, Obstacles(None, np.zeros((0, 2))))
+    blocker = OpponentBelief(np.array([0.5, 0.0]), np.zeros(2), np.eye(4) * 1e-4, True, 0)
+    plan = mpc.certify(np.full((5, 3), np.nan), state, Obstacles(blocker, np.zeros((0, 2))))
+    assert plan.source == "brake" and not plan.success
+
+
+@pytest.mark.parametrize("case", ["nan_state", "bad_shape", "nan_opponent", "nan_points", "none_points"])
+def test_never_raises_on_bad_input(mpc: MPCSafetyFilter, case: str) -> None:
+    proposal = rollout(np.tile([1.0, 0.0, 0.0], (5, 1)))
+    state = RobotState(np.array([1.0, 0.0, 0.0]))
+    obstacles = Obstacles(None, np.zeros((0, 2)))
+    if case == "nan_state":
+        state = RobotState(np.array([np.nan, 0.0, 0.0]))
+    elif case == "bad_shape":
+        proposal = np.zeros((3, 2))
+    elif case == "nan_opponent":
+        obstacles = Obstacles(OpponentBelief(np.array([np.nan, 1.0]), np.zeros(2), np.eye(4), True, 0), np.zeros((0, 2)))
+    elif case == "nan_points":
+        obstacles = Obstacles(None, np.array([[np.nan, 1.0], [5.0, 5.0]]))
+    else:
+        obstacles = Obstacles(None, None)  # type: ignore[arg-type]
+    mpc.reset()
+    plan = mpc.certify(proposal, state, obstacles)
+    assert isinstance(plan, CertifiedPlan) and np.all(np.isfinite(plan.velocities))
+    if case in ("nan_points", "none_points"):
+        assert plan.success  # unusable points are dropped, the rest is certified
+    else:
+        assert not plan.success and plan.source == "brake"
+
+
+@pytest.mark.parametrize("field,value", [("horizon", 0), ("dt", -0.1), ("margin", -1.0), ("max_speed", (1.0, 1.0)),
+                                         ("replan_dt", 0.5), ("slack_quadratic", 0.0), ("weight_velocity", (1, 0, 1))])
+def test_config_rejects_invalid_parameters(field: str, value) -> None:
+    with pytest.raises(ValueError, match=field):
+        MPCConfig(**{field: value})
+
+
+def test_passthrough_filter() -> None:
+    proposal = rollout(np.tile([3.0, 0.0, 0.0], (5, 1)))  # too fast, but "none" vouches for nothing
+    plan = PassthroughFilter().certify(proposal, RobotState(np.zeros(3)), Obstacles(None, np.zeros((0, 2))))
+    assert plan.success and plan.source == "passthrough" and np.allclose(plan.velocities[:, 0], 3.0)
+    plan = PassthroughFilter().certify(np.full((5, 3), np.nan), RobotState(np.ones(3)), Obstacles(None, np.zeros((0, 2))))
+    assert not plan.success and plan.source == "brake"
