@@ -82,6 +82,9 @@ class KalmanMemoryConfig:
     """Coasting steps after which the locked target's track is deleted and the lock released."""
     merge_distance: float = 0.35
     """Detections of one label in different views closer than this (m) are fused (overlapping cameras)."""
+    lock_settle: int = 5
+    """Steps at the episode start during which a first-in-view lock may still move to a track born in them
+    with a smaller bearing at birth (the first-in-view person may be missed in the very first frame)."""
     window: int = 10
     """Number k of past target beliefs returned in ``MemoryOutput.window``."""
     selection: str = "auto"
@@ -109,7 +112,7 @@ class KalmanMemoryConfig:
         _unit(self, "coast_velocity_decay", "grounding_rate", "confidence_rate", "coast_confidence_decay",
               open_low=True)
         _integers(self, "gallery_size", "n_init", "max_age", "target_max_age", "window")
-        _integers(self, "ambiguity_hold", minimum=0)
+        _integers(self, "ambiguity_hold", "lock_settle", minimum=0)
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}, got {self.selection!r}")
 
@@ -124,6 +127,9 @@ class NoneMemoryConfig:
     """Velocity uncertainty (m/s) reported in the belief covariance (velocity is unknown, reported 0)."""
     grounding_tie_tol: float = 1e-3
     """Scores closer than this to the best are a tie, broken by the smallest bearing (first in view)."""
+    lock_settle: int = 5
+    """Steps at the episode start during which a first-in-view lock may still move to a track born in them
+    with a smaller bearing at birth (the first-in-view person may be missed in the very first frame)."""
     window: int = 10
     """Number k of past beliefs returned in ``MemoryOutput.window``."""
 

@@ -43,15 +43,20 @@ def fuse_views(detections: Sequence[Detection], grounding: np.ndarray, merge_dis
     if merge_distance <= 0 or len(dets) < 2 or len({d.view for d in dets}) < 2:
         return dets, scores
     xy = np.array([d.floor_xy for d in dets], dtype=float)
+    views = np.array([d.view for d in dets])
+    labels = np.array([d.label for d in dets])
+    close = ((np.linalg.norm(xy[:, None] - xy[None], axis=2) < merge_distance)
+             & (views[:, None] != views[None]) & (labels[:, None] == labels[None]))
+    if not close.any():
+        return dets, scores
     alive = np.ones(len(dets), dtype=bool)
     out_d: list[Detection] = []
     out_g: list[float] = []
-    for i in np.argsort([-d.score for d in dets]):
+    for i in np.argsort([-d.score for d in dets], kind="stable"):
         if not alive[i]:
             continue
         alive[i] = False
-        near = [j for j in np.flatnonzero(alive) if dets[j].view != dets[i].view and dets[j].label == dets[i].label
-                and np.hypot(*(xy[j] - xy[i])) < merge_distance]
+        near = list(np.flatnonzero(alive & close[i]))
         det, g = dets[i], scores[i]
         if near:
             group = [i, *near]

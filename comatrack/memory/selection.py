@@ -4,7 +4,8 @@ The lock is made once and kept:
 
 * ``grounding`` (described instruction, DT): the visible track with the highest grounder score;
 * ``first_in_view`` (generic "first person in your line of sight", AT): the visible person nearest the front
-  camera axis (smallest |bearing| in the robot frame) at the start;
+  camera axis (smallest |bearing| in the robot frame) at the start (during the first ``lock_settle`` steps the
+  lock moves to a later-born track with a smaller bearing at birth, in case the first frame missed it);
 * ``auto``: first-in-view until some step's grounder scores differ (spread > ``grounding_tie_tol``), grounding
   from then on for the rest of the episode.
 
@@ -53,6 +54,7 @@ class TargetSelector:
         self.confidence = 0.0
         self.last_xy: np.ndarray | None = None
         self.switches = 0
+        self.steps = 0
 
     @property
     def mode(self) -> str:
@@ -66,6 +68,9 @@ class TargetSelector:
             self.described = True
         lock = next((t for t in tracks if t.id == self.lock_id), None) if self.lock_id is not None else None
         visible = [t for t in tracks if t.visible]
+        self.steps += 1
+        if self.steps <= cfg.lock_settle and not self.described and visible:
+            lock = self._settle(tracks, lock)
         if lock is None:
             lock = self._acquire(visible)
         else:
@@ -99,6 +104,19 @@ class TargetSelector:
         self.lock_id = ranked[0].id
         self.confidence = float(confidence)
         return ranked[0]
+
+    def _settle(self, tracks: Sequence[Track], lock: Track | None) -> Track | None:
+        """At the episode start: the first-in-view track is the one with the smallest bearing at birth among
+        the tracks born so far (a person missed in the first frame still counts as first in view)."""
+        early = [t for t in tracks if t.born_step < self.cfg.lock_settle]
+        if not early:
+            return lock
+        best = min(early, key=lambda t: bearing(t.birth_xy))
+        if lock is None or best.id == lock.id:
+            return lock
+        self.lock_id = best.id
+        self.last_xy = None
+        return best
 
     def _maybe_switch(self, lock: Track, visible: list[Track]) -> Track:
         others = [t for t in visible if t.id != lock.id and t.is_confirmed]
