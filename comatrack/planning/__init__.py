@@ -4,4 +4,4 @@ Importing this package registers ``proposer``/``pursuit``, ``ibvs``, ``flow``; `
 ``none``; ``controller``/``velocity``.
 """
 
-from comatrack.planning import controller, mpc, passthrough  # noqa: F401  (registration)
+from comatrack.planning import controller, flow_proposer, ibvs, mpc, passthrough, pursuit  # noqa: F401  (registration)

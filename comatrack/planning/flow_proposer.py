@@ -1,0 +1,118 @@
+"""The ``flow`` proposer: conditional flow matching over the five waypoints."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from comatrack.contract import ProposerInput
+from comatrack.planning import _checks
+from comatrack.planning.condition import ConditionConfig, check_inputs, condition_dim, encode_condition
+from comatrack.planning.flow_model import FlowWaypointModel, load_checkpoint
+from comatrack.planning.kinematics import hold_waypoints
+from comatrack.registry import register
+
+
+@dataclass(frozen=True)
+class FlowProposerConfig:
+    """Parameters of the flow proposer."""
+
+    checkpoint: str | None = None
+    """Path of a :func:`~comatrack.planning.flow_model.save_checkpoint` file (or pass ``model=``)."""
+    n_steps: int = 10
+    """Euler steps from noise (t=0) to waypoints (t=1)."""
+    seed: int = 0
+    """Seed of the proposer's ``torch.Generator`` (reset by :meth:`FlowProposer.reset`)."""
+    condition: ConditionConfig = field(default_factory=ConditionConfig)
+    """Condition layout, used when the checkpoint does not carry one."""
+
+    def __post_init__(self) -> None:
+        _checks.positive_int("n_steps", self.n_steps)
+        if not isinstance(self.seed, int):
+            raise ValueError(f"seed must be an int, got {self.seed!r}")
+
+
+@dataclass(frozen=True)
+class StochasticProposal:
+    """A noisy sample for GRPO: ``waypoints`` (B, H, 3) numpy, ``chain`` (B, K+1, d) normalised torch,
+    ``log_prob`` (B,) torch, ``conditions`` (B, D) torch (raw), ``noise_std`` the per-step std used."""
+
+    waypoints: np.ndarray
+    chain: torch.Tensor
+    log_prob: torch.Tensor
+    conditions: torch.Tensor
+    noise_std: float
+
+
+@register("proposer", "flow")
+class FlowProposer:
+    """``propose(inputs) -> (H, 3)`` by Euler-sampling the flow model conditioned on
+    :func:`~comatrack.planning.condition.encode_condition`. Inputs that cannot be encoded (NaN belief,
+    empty lidar, no target belief) give the stand-still plan and set ``last_error``; the same seed gives
+    the same samples."""
+
+    def __init__(self, config: FlowProposerConfig | None = None, model: FlowWaypointModel | None = None) -> None:
+        self.config = config or FlowProposerConfig()
+        condition = self.config.condition
+        if model is None:
+            if self.config.checkpoint is None:
+                raise ValueError("checkpoint must name a flow checkpoint when no model is given")
+            model, stored = load_checkpoint(self.config.checkpoint)
+            condition = stored or condition
+        if model.config.cond_dim != condition_dim(condition):
+            raise ValueError(f"condition layout gives {condition_dim(condition)} features, model expects "
+                             f"{model.config.cond_dim}")
+        self.model = model.eval()
+        self.condition = condition
+        self.last_error: str | None = None
+        self._generator = torch.Generator().manual_seed(self.config.seed)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Re-seed the sampler (``seed`` defaults to the config's)."""
+        self._generator = torch.Generator().manual_seed(self.config.seed if seed is None else int(seed))
+        self.last_error = None
+
+    def encode(self, inputs: Sequence[ProposerInput]) -> torch.Tensor:
+        """Conditions (B, D) of a batch of inputs (raises ``ValueError`` on bad input)."""
+        return torch.as_tensor(np.stack([encode_condition(i, self.condition) for i in inputs]))
+
+    def _usable(self, inputs: ProposerInput) -> str | None:
+        if not inputs.window:
+            return "no target belief in the window"
+        return check_inputs(inputs, self.condition)
+
+    def propose(self, inputs: ProposerInput) -> np.ndarray:
+        """Waypoints (H, 3) in the robot frame."""
+        return self.propose_batch([inputs])[0]
+
+    def propose_batch(self, inputs: Sequence[ProposerInput]) -> np.ndarray:
+        """Waypoints (B, H, 3); unusable inputs get the stand-still plan."""
+        H = self.model.config.horizon
+        out = np.repeat(hold_waypoints(H)[None], len(inputs), axis=0)
+        errors = [self._usable(i) for i in inputs]
+        good = [i for i, e in zip(inputs, errors) if e is None]
+        self.last_error = next((e for e in errors if e is not None), None)
+        if good:
+            samples = self.model.sample(self.encode(good), self.config.n_steps, self._generator)[:, 0]
+            out[[k for k, e in enumerate(errors) if e is None]] = samples.numpy().astype(float)
+        return out
+
+    def propose_stochastic(self, inputs: Sequence[ProposerInput], noise_std: float) -> StochasticProposal:
+        """Noisy Euler chains with their log-probabilities (see :mod:`~comatrack.planning.flow_matching`);
+        raises ``ValueError`` on unusable inputs (training code must not sample from garbage)."""
+        for inp in inputs:
+            error = self._usable(inp)
+            if error:
+                raise ValueError(error)
+        conditions = self.encode(inputs)
+        waypoints, chain, log_prob = self.model.sample_stochastic(conditions, self.config.n_steps, noise_std,
+                                                                  self._generator)
+        return StochasticProposal(waypoints.numpy().astype(float), chain, log_prob, conditions, float(noise_std))
+
+    def log_prob(self, proposal: StochasticProposal, model: FlowWaypointModel | None = None) -> torch.Tensor:
+        """Log-probability (B,) of a proposal's chains under ``model`` (default: this proposer's current
+        weights); differentiable for the GRPO ratio."""
+        return (model or self.model).log_prob(proposal.chain, proposal.conditions, proposal.noise_std)
