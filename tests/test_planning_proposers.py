@@ -1,0 +1,106 @@
+"""Pursuit and IBVS proposers, the velocity controller."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from comatrack.contract import MAX_SPEED, CertifiedPlan, ProposerInput, RobotState, TargetBelief, WaypointProposer
+from comatrack.planning.controller import VelocityController, VelocityControllerConfig
+from comatrack.planning.ibvs import IBVSConfig, IBVSProposer
+from comatrack.planning.pursuit import PursuitConfig, PursuitProposer
+from comatrack.registry import build
+
+
+def belief(x: float, y: float, vx: float = 0.0, vy: float = 0.0, box=None, view=None) -> TargetBelief:
+    return TargetBelief(np.array([x, y]), np.array([vx, vy]), np.eye(4) * 0.01, True, 0, 1.0, box=box, view=view)
+
+
+def make(window=(), features=None) -> ProposerInput:
+    return ProposerInput(tuple(window), None, np.full(8, 5.0), np.linspace(-np.pi, np.pi, 8, endpoint=False), 10.0,
+                         features or {})
+
+
+def test_registry_builds_protocol_instances() -> None:
+    for name in ("pursuit", "ibvs"):
+        assert isinstance(build("proposer", name), WaypointProposer)
+
+
+def test_pursuit_closes_in_with_limited_speed_and_faces_the_target() -> None:
+    cfg = PursuitConfig(max_speed=1.0)
+    plan = PursuitProposer(cfg).propose(make([belief(6.0, 0.0)]))
+    steps = np.linalg.norm(np.diff(np.vstack([np.zeros(2), plan[:, :2]]), axis=0), axis=1)
+    assert plan.shape == (5, 3) and np.allclose(steps, cfg.max_speed * cfg.dt)  # 3.75 m to close: full speed
+    assert np.allclose(plan[:, 1], 0.0) and np.allclose(plan[:, 2], 0.0)
+
+
+def test_pursuit_holds_the_follow_distance_and_backs_off() -> None:
+    proposer = PursuitProposer()
+    at_distance = proposer.propose(make([belief(2.25, 0.0)]))
+    assert np.allclose(at_distance, 0.0, atol=1e-9)
+    too_close = proposer.propose(make([belief(1.0, 0.0)]))
+    assert np.all(np.diff(np.concatenate([[0.0], too_close[:, 0]])) < 0)  # reversing, still facing it
+    assert np.allclose(too_close[:, 2], 0.0)
+
+
+def test_pursuit_turns_toward_a_target_on_the_left_with_limited_rate() -> None:
+    cfg = PursuitConfig()
+    plan = PursuitProposer(cfg).propose(make([belief(0.0, 5.0)]))
+    turns = np.diff(np.concatenate([[0.0], plan[:, 2]]))
+    assert turns[0] > 0 and np.all(turns >= 0) and np.all(turns <= cfg.max_yaw_rate * cfg.dt + 1e-9)
+    bearing = np.arctan2(5.0 - plan[-1, 1], 0.0 - plan[-1, 0])
+    assert abs(plan[-1, 2] - bearing) < 1e-6  # facing the target once the turn is done
+    assert plan[-1, 1] > 0.5  # moving left, toward the goal behind the target
+
+
+def test_pursuit_uses_the_target_velocity_and_survives_bad_beliefs() -> None:
+    still = PursuitProposer().propose(make([belief(4.0, 0.0)]))
+    moving = PursuitProposer().propose(make([belief(4.0, 0.0, vx=0.0, vy=1.0)]))
+    assert moving[-1, 1] > still[-1, 1] + 0.1
+    nan = belief(np.nan, 0.0)
+    assert np.allclose(PursuitProposer().propose(make([belief(4.0, 0.0), nan])), still)  # older finite belief
+    assert np.array_equal(PursuitProposer().propose(make([nan])), np.zeros((5, 3)))
+    assert np.array_equal(PursuitProposer().propose(make([])), np.zeros((5, 3)))
+
+
+def test_ibvs_servo_signs() -> None:
+    proposer = IBVSProposer(IBVSConfig(desired_height=0.4))
+    size = {"image_size": (640, 480)}
+    centred = proposer.command(make(features={**size, "box": [300, 100, 340, 292], "view": "front"}))  # h = 0.4
+    assert np.allclose(centred, 0.0, atol=1e-9)
+    right_small = proposer.command(make(features={**size, "box": [500, 200, 540, 296], "view": "front"}))
+    assert right_small[0] > 0 and right_small[2] < 0  # far (small box) and to the right
+    big = proposer.command(make(features={**size, "box": [200, 0, 440, 480]}))
+    assert big[0] < 0 and big[0] >= -0.5 * proposer.config.max_speed
+    side = proposer.command(make([belief(0.0, 2.0, box=np.array([0, 0, 10, 10.0]), view="left")]))
+    assert side[2] == proposer.config.max_yaw_rate
+    plan = proposer.propose(make(features={**size, "box": [500, 200, 540, 296]}))
+    assert plan.shape == (5, 3) and plan[-1, 2] < 0 and plan[-1, 0] > 0
+
+
+def test_ibvs_without_box_turns_to_the_belief_or_stands_still() -> None:
+    proposer = IBVSProposer()
+    turn = proposer.command(make([belief(0.0, -3.0)]))
+    assert turn[0] == 0 and turn[2] < 0
+    assert np.array_equal(proposer.propose(make([])), np.zeros((5, 3)))
+    assert np.array_equal(proposer.propose(make([belief(np.nan, 1.0)])), np.zeros((5, 3)))
+
+
+@pytest.mark.parametrize("factory,field,value", [
+    (PursuitConfig, "max_speed", 0.0), (PursuitConfig, "horizon", 0), (PursuitConfig, "follow_distance", -1.0),
+    (IBVSConfig, "desired_height", 1.5), (IBVSConfig, "gain_yaw", -1.0), (IBVSConfig, "image_size", (0, 480)),
+    (VelocityControllerConfig, "max_speed", (1.0, 0.0, 1.0)), (VelocityControllerConfig, "control_dt", 0.0),
+])
+def test_configs_reject_invalid_parameters(factory, field: str, value) -> None:
+    with pytest.raises(ValueError, match=field):
+        factory(**{field: value})
+
+
+def test_controller_normalises_clips_and_rate_limits() -> None:
+    plan = CertifiedPlan(np.array([[1.0, -0.5, 4.0]] + [[0.0, 0.0, 0.0]] * 4), np.zeros((5, 3)), True)
+    action = VelocityController().command(plan, RobotState(np.zeros(3)))
+    assert np.allclose(action, [1.0 / MAX_SPEED[0], -0.5 / MAX_SPEED[1], 1.0])
+    limited = VelocityController(VelocityControllerConfig(rate_limit=True)).command(plan, RobotState(np.zeros(3)))
+    assert np.allclose(limited, [0.4 / MAX_SPEED[0], -0.4 / MAX_SPEED[1], 0.8 / MAX_SPEED[2]])
+    broken = CertifiedPlan(np.full((5, 3), np.nan), np.zeros((5, 3)), False)
+    assert np.array_equal(VelocityController().command(broken, RobotState(np.zeros(3))), np.zeros(3))
