@@ -61,9 +61,10 @@ class KalmanMemoryConfig:
     """Weight lambda of appearance in the cost (1 - lambda) d^2/gate + lambda d_app/appearance_gate."""
     appearance_gate: float = 0.35
     """Largest cosine distance 1 - max_k <g_k, e> to a track's gallery that may match."""
-    ambiguity_d2: float = 4.0
-    """A match whose swap with another track costs less than this much more (in d^2 + log det S units)
-    is ambiguous: both tracks coast instead of updating (two look-alikes crossing or occluding)."""
+    ambiguity_d2: float = 8.0
+    """A match whose swap with another track costs less than this much more (in d^2 + log det S units,
+    summed over the steps held so far) is ambiguous: both tracks coast instead of updating (two look-alikes
+    crossing, or one hiding the other) until the evidence separates them."""
     ambiguity_hold: int = 8
     """Most consecutive steps a track may be held back as ambiguous before it commits (0: never hold)."""
     gallery_size: int = 30

@@ -93,6 +93,8 @@ class Track:
         self.match_app: float | None = None
         self.ambiguous_steps = 0
         """Consecutive steps the match was held back as ambiguous (see ``MultiObjectTracker``)."""
+        self.hold_cost = 0.0
+        """Sum of the costs of the contested detections over those steps (the evidence so far)."""
         self._gallery = np.zeros((cfg.gallery_size, 0))
         self._gallery_n = 0
         self._gallery_next = 0

@@ -11,7 +11,8 @@ from typing import Sequence
 import numpy as np
 
 from comatrack.contract import Detection
-from comatrack.memory.association import appearance_distance, assign, combined_cost, mahalanobis_sq
+from comatrack.memory.association import (INFEASIBLE, appearance_distance, assign, combined_cost,
+                                          mahalanobis_sq)
 from comatrack.memory.config import KalmanMemoryConfig
 from comatrack.memory.track import MotionModel, Track, TrackState
 
@@ -78,12 +79,16 @@ class MultiObjectTracker:
         confirmed = [i for i, t in enumerate(self.tracks) if t.is_confirmed]
         coasting = [i for i in confirmed if self.tracks[i].time_since_update > 1]
         tentative = [i for i, t in enumerate(self.tracks) if t.state is TrackState.TENTATIVE]
-        matches = self._match(confirmed, cost, free)
+        # evidence accumulated while held (a sequential test): a per-row constant, so it only decides
+        # between tracks contesting the same detection
+        evidence = cost + np.array([t.hold_cost for t in self.tracks])[:, None] if self.tracks else cost
+        evidence[cost >= INFEASIBLE] = INFEASIBLE
+        matches = self._match(confirmed, evidence, free)
         if appearance_reid and coasting:
             matches += self._match_by_appearance(coasting, matches, meas, app, free)
         matches += self._match(tentative, cost, free)
 
-        held = self._ambiguous(matches, confirmed, cost)
+        held = self._ambiguous(matches, confirmed, evidence, cost, has_app=meas.embeddings is not None)
         self.rival_d2 = {}
         similar = np.isnan(app) | (app <= cfg.appearance_gate)
         in_gate = (d2 <= cfg.gate_chi2) & similar
@@ -106,8 +111,10 @@ class MultiObjectTracker:
         for i, t in enumerate(self.tracks):
             if i in held:
                 t.ambiguous_steps += 1
+                t.hold_cost += held[i]
             else:
                 t.ambiguous_steps = 0
+                t.hold_cost = 0.0
             if i not in matched_rows or i in held:
                 t.mark_missed(protected=(t.id == protected))
         for j in np.flatnonzero(free):
@@ -117,32 +124,37 @@ class MultiObjectTracker:
         self.tracks = [t for t in self.tracks if t.state is not TrackState.DELETED]
         return self.tracks
 
-    def _ambiguous(self, matches: list[tuple[int, int]], confirmed: list[int], cost: np.ndarray) -> set[int]:
+    def _ambiguous(self, matches: list[tuple[int, int]], confirmed: list[int], evidence: np.ndarray,
+                   cost: np.ndarray, has_app: bool) -> dict[int, float]:
         """Confirmed tracks whose assignment this step is a near-tie with a swap (two look-alikes at one
-        spot, or one hiding the other): they coast instead of committing, for at most ``ambiguity_hold``
-        steps, so a crossing does not hand one's detections to the other."""
+        spot, or one hiding the other), mapped to this step's cost of the contested detection. They coast
+        instead of committing and add that cost to their ``hold_cost`` until the accumulated evidence
+        separates them by ``ambiguity_d2`` or ``ambiguity_hold`` steps pass, so a crossing does not hand
+        one's detections to the other."""
         cfg = self.cfg
         if cfg.ambiguity_hold == 0 or len(confirmed) < 2:
-            return set()
-        margin = cfg.ambiguity_d2 / cfg.gate_chi2 / max(1.0 - cfg.appearance_weight, 1e-6)
+            return {}
+        margin = cfg.ambiguity_d2 / cfg.gate_chi2 * ((1.0 - cfg.appearance_weight) if has_app else 1.0)
         col_of = {i: j for i, j in matches}
-        held: set[int] = set()
+        confirmed_set = set(confirmed)
+        held: dict[int, float] = {}
         for i, j in matches:
-            if i not in confirmed:
+            if i not in confirmed_set:
                 continue
             for k in confirmed:
-                if k == i or cost[k, j] >= 1e6:
+                if k == i or evidence[k, j] >= INFEASIBLE:
                     continue
                 l = col_of.get(k)
                 if l is None:
-                    gap = cost[k, j] - cost[i, j]
-                elif cost[i, l] < 1e6:
-                    gap = cost[i, l] + cost[k, j] - cost[i, j] - cost[k, l]
+                    gap = evidence[k, j] - evidence[i, j]
+                elif evidence[i, l] < INFEASIBLE:
+                    gap = evidence[i, l] + evidence[k, j] - evidence[i, j] - evidence[k, l]
                 else:
                     continue
                 if gap < margin:
-                    held.update((i, k))
-        return {i for i in held if self.tracks[i].ambiguous_steps < cfg.ambiguity_hold}
+                    held[i] = cost[i, j]
+                    held[k] = cost[k, l] if l is not None else cost[k, j]
+        return {i: c for i, c in held.items() if self.tracks[i].ambiguous_steps < cfg.ambiguity_hold}
 
     @staticmethod
     def _match(rows: list[int], cost: np.ndarray, free: np.ndarray) -> list[tuple[int, int]]:

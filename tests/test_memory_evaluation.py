@@ -1,0 +1,103 @@
+"""The identity-metrics helper, on hand-built outputs (exact values) and on synthetic AT/DT-like episodes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from comatrack.contract import Detection, MemoryOutput, TargetBelief
+from comatrack.memory import KalmanMemory, NoneMemory
+from comatrack.memory.evaluation import Episode, evaluate, evaluate_memory, summarize
+from comatrack.memory.synthetic import Noise, tracking_episode
+
+
+def det(gt: int, xy: tuple[float, float], k: int) -> Detection:
+    return Detection(view="front", box=np.array([k, gt, k + 1.0, gt + 1.0]), score=0.9,
+                     floor_xy=np.array(xy, dtype=float), floor_cov=np.eye(2) * 0.01, extra={"gt_id": gt})
+
+
+def belief(d: Detection | None, xy: tuple[float, float], track: int) -> MemoryOutput:
+    b = TargetBelief(position=np.array(xy, dtype=float), velocity=np.zeros(2), covariance=np.eye(4),
+                     visible=d is not None, steps_since_seen=0 if d is not None else 1, identity_confidence=0.5,
+                     track_id=track, box=None if d is None else d.box, view=None if d is None else d.view)
+    return MemoryOutput(target=b, opponent=None)
+
+
+def hand_episode() -> tuple[Episode, list[MemoryOutput]]:
+    """10 steps: target (id 0) at (3, 0), other (id 1) at (3, 2). The belief follows the target for 5 steps,
+    coasts 2 (target hidden), then follows the other person for 3; step 9 has no belief at all."""
+    detections, outputs = [], []
+    for k in range(10):
+        target = det(0, (3.0, 0.0), k)
+        other = det(1, (3.0, 2.0), k)
+        dets = [other] if k in (5, 6) else [target, other]
+        detections.append(dets)
+        if k < 5:
+            outputs.append(belief(target, (3.1, 0.0), 7))
+        elif k < 7:
+            outputs.append(belief(None, (3.0, 0.2), 7))
+        elif k < 9:
+            outputs.append(belief(other, (3.0, 2.0), 8))
+        else:
+            outputs.append(MemoryOutput(target=None, opponent=None))
+    truth = np.tile([3.0, 0.0], (10, 1))
+    episode = Episode(detections, [np.zeros(len(d)) for d in detections], np.zeros((10, 3)), 0, truth)
+    return episode, outputs
+
+
+def test_metrics_on_hand_built_outputs() -> None:
+    episode, outputs = hand_episode()
+    m = evaluate(episode, outputs)
+    assert m.selected == (0, 0, 0, 0, 0, 0, 0, 1, 1, None)
+    assert m.correct_fraction == pytest.approx(0.7)
+    assert m.correct_fraction_visible == pytest.approx(5 / 8)   # steps 0-4, 7-9 show the target
+    assert m.id_switches == 1
+    assert m.lock_fraction == pytest.approx(0.9)
+    expected = np.mean([0.1] * 5 + [0.2] * 2 + [2.0] * 2)
+    assert m.position_error == pytest.approx(expected)
+
+
+def test_clear_mot_continuity_keeps_identity_at_a_shared_spot() -> None:
+    """Two people at one spot: a belief built from the other's detection is not a switch while the previous
+    identity is still within ``keep_radius``; it is once that person is farther away."""
+    a0, b0 = det(0, (3.0, 0.0), 0), det(1, (3.0, 1.0), 0)
+    a1, b1 = det(0, (3.0, 0.0), 1), det(1, (3.0, 0.1), 1)
+    a2, b2 = det(0, (3.0, 0.0), 2), det(1, (3.0, 1.0), 2)
+    detections = [[a0, b0], [a1, b1], [a2, b2]]
+    outputs = [belief(a0, (3.0, 0.0), 1), belief(b1, (3.0, 0.1), 1), belief(b2, (3.0, 1.0), 1)]
+    episode = Episode(detections, [np.zeros(2)] * 3, np.zeros((3, 3)), 0)
+    m = evaluate(episode, outputs)
+    assert m.selected == (0, 0, 1) and m.id_switches == 1
+    assert evaluate(episode, outputs, keep_radius=0.05).selected == (0, 1, 1)
+    # no target_xy: the error is measured against the target's detection
+    assert m.position_error == pytest.approx(np.mean([0.0, 0.1, 1.0]))
+
+
+def test_evaluate_rejects_mismatched_lengths_and_summary_ignores_nan() -> None:
+    episode, outputs = hand_episode()
+    with pytest.raises(ValueError, match="steps"):
+        evaluate(episode, outputs[:-1])
+    m = evaluate(episode, outputs)
+    nan = evaluate(Episode([[]], [np.zeros(0)], np.zeros((1, 3)), 0), [MemoryOutput(None, None)])
+    assert np.isnan(nan.position_error) and np.isnan(nan.correct_fraction_visible)
+    s = summarize([m, nan])
+    assert s.episodes == 2 and s.position_error == pytest.approx(m.position_error)
+    assert s.id_switches == pytest.approx(0.5)
+    assert "switches/ep" in s.row("kalman")
+
+
+@pytest.mark.parametrize("distinct, floor", [(False, 0.85), (True, 0.98)])
+def test_kalman_beats_none_on_synthetic_episodes(distinct: bool, floor: float) -> None:
+    """AT-like (clones, tied grounding) and DT-like (distinct looks, noisy grounding) episodes: the kalman
+    memory keeps the target on at least ``floor`` of the steps, more than the baseline, and switches far
+    less. (AT here is harsh: clones hide the target for seconds at a time; measured 89 % on these 8.)"""
+    rng = np.random.default_rng(0)
+    noise = Noise(grounding_std=0.1 if distinct else 0.0)
+    episodes = [tracking_episode(rng, clones=int(rng.integers(1, 7)), steps=150, distinct=distinct, noise=noise)
+                for _ in range(8)]
+    kalman, per = evaluate_memory(KalmanMemory(), episodes)
+    none, _ = evaluate_memory(NoneMemory(), episodes)
+    assert kalman.correct_fraction >= floor and kalman.correct_fraction > none.correct_fraction
+    assert kalman.id_switches <= 0.5 and none.id_switches > 4 * max(kalman.id_switches, 0.25)
+    assert kalman.position_error < 0.5 < none.position_error
+    assert all(m.steps == 150 for m in per)
