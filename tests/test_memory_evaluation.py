@@ -7,7 +7,8 @@ import pytest
 
 from comatrack.contract import Detection, MemoryOutput, TargetBelief
 from comatrack.memory import KalmanMemory, NoneMemory
-from comatrack.memory.evaluation import Episode, evaluate, evaluate_memory, summarize
+from comatrack.memory.evaluation import (Episode, EpisodeRecorder, evaluate, evaluate_memory, label_detections,
+                                         summarize)
 from comatrack.memory.synthetic import Noise, tracking_episode
 
 
@@ -101,3 +102,28 @@ def test_kalman_beats_none_on_synthetic_episodes(distinct: bool, floor: float) -
     assert kalman.id_switches <= 0.5 and none.id_switches > 4 * max(kalman.id_switches, 0.25)
     assert kalman.position_error < 0.5 < none.position_error
     assert all(m.steps == 150 for m in per)
+
+
+def test_label_detections_and_recorder() -> None:
+    rng = np.random.default_rng(4)
+    a = Detection(view="front", box=np.zeros(4), score=0.9, floor_xy=np.array([3.05, 0.0]), extra={"seg_id": 1001})
+    b = Detection(view="left", box=np.ones(4), score=0.9, floor_xy=np.array([0.1, 2.9]), extra={"seg_id": 1002})
+    c = Detection(view="front", box=np.full(4, 2.0), score=0.4, floor_xy=np.array([6.0, 6.0]))
+    truth = {1001: np.array([3.0, 0.0]), 1002: np.array([0.0, 3.0])}
+    by_pos = label_detections([b, c, a], truth)
+    assert [d.extra["gt_id"] for d in by_pos] == [1002, None, 1001]
+    by_key = label_detections([a, b], key="seg_id")
+    assert [d.extra["gt_id"] for d in by_key] == [1001, 1002] and "gt_id" not in a.extra
+    recorder = EpisodeRecorder(target_id=1001)
+    for t in range(12):
+        shift = np.array([0.1 * t, 0.0])
+        dets = [Detection(view="front", box=np.array([t, 0, t + 1, 1.0]), score=0.9,
+                          floor_xy=truth[1001] + shift + rng.normal(0, 0.02, 2), floor_cov=np.eye(2) * 4e-4),
+                Detection(view="left", box=np.array([t, 5, t + 1, 6.0]), score=0.9,
+                          floor_xy=truth[1002] + rng.normal(0, 0.02, 2), floor_cov=np.eye(2) * 4e-4)]
+        recorder.add(dets, np.array([0.9, 0.1]), np.zeros(3), truth[1001] + shift,
+                     people_xy={1001: truth[1001] + shift, 1002: truth[1002]})
+    episode = recorder.episode()
+    assert len(episode) == 12 and episode.odometry.shape == (12, 3)
+    summary, _ = evaluate_memory(KalmanMemory(), [episode])
+    assert summary.correct_fraction == 1.0 and summary.position_error < 0.05

@@ -10,14 +10,20 @@ an episode through a memory; :func:`evaluate` scores the outputs:
   identity is still detected within ``keep_radius`` of the belief;
 * ``id_switches``: changes of the selected ground-truth identity between steps where it is known;
 * ``position_error``: mean |belief position - true position| (m) over steps with both.
+
+On simulator episodes, record each step with :class:`EpisodeRecorder` (identities from the oracle
+detector's ``extra["seg_id"]``, or by position from the privileged people poses for other detectors) and
+either replay the episode through memories (:func:`evaluate_memory`) or score recorded outputs
+(:func:`evaluate`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Hashable, Iterable, Sequence
+from dataclasses import dataclass, replace
+from typing import Any, Hashable, Iterable, Mapping, Sequence
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from comatrack.contract import Detection, MemoryOutput, TargetBelief, TargetMemory
 
@@ -69,6 +75,57 @@ class Summary:
         return (f"{name:<10} episodes={self.episodes:4d}  correct={self.correct_fraction:6.1%}  "
                 f"correct(visible)={self.correct_fraction_visible:6.1%}  switches/ep={self.id_switches:5.2f}  "
                 f"pos_err={self.position_error:5.2f} m  locked={self.lock_fraction:6.1%}")
+
+
+def label_detections(detections: Sequence[Detection], people_xy: Mapping[Hashable, np.ndarray] | None = None,
+                     key: str | None = None, radius: float = 0.6) -> list[Detection]:
+    """Copies of ``detections`` with ``extra["gt_id"]`` set: from ``extra[key]`` when ``key`` is given (e.g.
+    the oracle detector's ``"seg_id"``), else by a minimum-distance assignment of floor points to the true
+    robot-frame positions ``people_xy`` (id -> (2,) m) within ``radius`` (unassigned: ``None``)."""
+    dets = list(detections)
+    if key is not None:
+        return [replace(d, extra={**d.extra, "gt_id": d.extra.get(key)}) for d in dets]
+    ids = list(people_xy or {})
+    gt: list[Any] = [None] * len(dets)
+    placed = [k for k, d in enumerate(dets) if d.floor_xy is not None and d.label == "person"]
+    if ids and placed:
+        truth = np.array([np.asarray(people_xy[i], dtype=float) for i in ids])
+        xy = np.array([np.asarray(dets[k].floor_xy, dtype=float) for k in placed])
+        dist = np.linalg.norm(xy[:, None] - truth[None], axis=2)
+        rows, cols = linear_sum_assignment(np.where(dist < radius, dist, 1e6))
+        for r, c in zip(rows, cols):
+            if dist[r, c] < radius:
+                gt[placed[r]] = ids[c]
+    return [replace(d, extra={**d.extra, "gt_id": g}) for d, g in zip(dets, gt)]
+
+
+class EpisodeRecorder:
+    """Collects the steps of a live (e.g. simulator) episode into an :class:`Episode`.
+
+    Per step call ``add(detections, grounding, odometry, target_xy, people_xy=..., key=...)`` with the
+    detections and scores the memory was given, the odometry pose (3,), the true target floor point (2,)
+    in the robot frame, and either ``key`` (detections already carry their identity in ``extra[key]``) or
+    ``people_xy`` (true robot-frame points per identity, to label by position); ``episode()`` returns it.
+    """
+
+    def __init__(self, target_id: Hashable) -> None:
+        self.target_id = target_id
+        self.detections: list[list[Detection]] = []
+        self.grounding: list[np.ndarray] = []
+        self.odometry: list[np.ndarray] = []
+        self.target_xy: list[np.ndarray] = []
+
+    def add(self, detections: Sequence[Detection], grounding: np.ndarray, odometry: np.ndarray,
+            target_xy: np.ndarray | None = None, people_xy: Mapping[Hashable, np.ndarray] | None = None,
+            key: str | None = None) -> None:
+        self.detections.append(label_detections(detections, people_xy, key))
+        self.grounding.append(np.asarray(grounding, dtype=float))
+        self.odometry.append(np.asarray(odometry, dtype=float))
+        self.target_xy.append(np.full(2, np.nan) if target_xy is None else np.asarray(target_xy, dtype=float))
+
+    def episode(self) -> Episode:
+        return Episode(self.detections, self.grounding, np.array(self.odometry).reshape(-1, 3), self.target_id,
+                       np.array(self.target_xy).reshape(-1, 2))
 
 
 def run_memory(memory: TargetMemory, episode: Episode, **reset_kwargs: Any) -> list[MemoryOutput]:
