@@ -15,8 +15,9 @@ normals ``n_j = dg_j/dp`` come from casadi Jacobians of the same symbols. Keep-o
 the opponent's predicted centre ``c + v t_k`` with radius ``r_opp + ROBOT_RADIUS + margin`` inflated by
 ``covariance_scale`` times the standard deviation of the predicted position (largest eigenvalue), and
 the ``n_obstacle_points`` lidar points nearest the reference pose with radius ``ROBOT_RADIUS + margin``.
-Each disc is linearised at the reference pose, unless the straight line from the robot to that pose
-crosses the disc: then at the robot's start, so the half-space keeps the robot on its own side.
+Each disc is linearised at the point nearest to it on the straight line from the robot's start to the
+reference pose (so the half-space contains that line and stopping short stays feasible); if that line
+crosses the disc, at the start, so the half-space keeps the robot on its own side.
 A tangent half-space excludes the whole disc, so the linearised keep-out is conservative; the QP's radii
 also carry a small ``backoff`` that absorbs the error of the linearised dynamics.
 
@@ -75,6 +76,8 @@ class MPCConfig:
     """Lidar points constrained per step (the nearest to the reference pose)."""
     obstacle_range: float = 3.0
     """Points farther than this from a reference pose are ignored (m)."""
+    point_separation: float = 0.3
+    """Points constrained at one step are at least this far apart (m); 0 keeps the plain nearest."""
     weight_velocity: tuple[float, float, float] = (1.0, 1.0, 0.1)
     """``W_u`` diagonal: cost of changing the proposed velocities."""
     weight_position: float = 1.0
@@ -111,7 +114,7 @@ class MPCConfig:
         for name in ("dt", "robot_radius", "obstacle_range", "slack_linear", "slack_quadratic", "eps_abs", "sqp_tolerance",
                      "weight_position", "weight_heading"):
             _checks.positive(name, getattr(self, name))
-        for name in ("replan_dt", "margin", "backoff", "covariance_scale", "max_inflation", "max_slack",
+        for name in ("replan_dt", "margin", "backoff", "point_separation", "covariance_scale", "max_inflation", "max_slack",
                      "clearance_tolerance", "eps_rel"):
             _checks.non_negative(name, getattr(self, name))
         if self.replan_dt > self.dt:
@@ -130,8 +133,8 @@ class Linearization:
     current velocity (clipped to the bounds). Keep-out rows ``j`` (R = H * (1 + n_obstacle_points)):
     ``row_step`` (R,) the step ``k`` in 1..H they constrain, ``centres`` (R, 2) m, ``radii`` (R,) m
     (including ``backoff``), ``active`` (R,) bool (inactive rows are unconstrained), ``anchors`` (R, 2) the
-    point where each row's distance is linearised: the reference pose, or the robot's start when the
-    straight line from the start to the reference pose crosses the disc (the reference "tunnelled").
+    point where each row's distance is linearised: the point of the segment start -> reference pose
+    nearest the centre, or the start when that segment crosses the disc (the reference "tunnelled").
     """
 
     u_prop: np.ndarray
@@ -241,6 +244,20 @@ def project_velocities(u: np.ndarray, v0: np.ndarray, config: MPCConfig) -> np.n
         prev = [max(-vm, min(vm, max(p - d, min(p + d, x)))) for x, p, d, vm in zip(step, prev, dv, vmax)]
         rows.append(prev)
     return np.array(rows).reshape(-1, 3)
+
+
+def select_points(points: np.ndarray, dist: np.ndarray, count: int, max_range: float, separation: float) -> np.ndarray:
+    """Indices of up to ``count`` points nearest first (``dist`` (P,) m), within ``max_range``, each at
+    least ``separation`` from those already chosen (so one wall patch does not take every row)."""
+    order = np.argsort(dist)[:16 * count]  # scanning the nearest few suffices, and bounds the loop
+    order = order[dist[order] <= max_range]
+    chosen: list[int] = []
+    for index in order:
+        if all(np.hypot(*(points[index] - points[j])) >= separation for j in chosen):
+            chosen.append(int(index))
+            if len(chosen) == count:
+                break
+    return np.array(chosen, dtype=int)
 
 
 def plan_cost(u: np.ndarray, poses: np.ndarray, lin: Linearization, config: MPCConfig) -> float:
@@ -356,7 +373,7 @@ class MPCSafetyFilter:
                              np.zeros(R, dtype=bool), np.zeros((R, 2)))
 
     def _qp_data_function(self) -> ca.Function:
-        """casadi Function ``theta -> (A data in CSC order, dynamics offsets d (3H), keep-out rhs (R))``.
+        """casadi Function ``theta -> [A data in CSC order; dynamics offsets d (3H); keep-out rhs (R)]``.
 
         ``theta`` packs ``x_bar[1:]`` (3H), ``u_bar`` (3H), keep-out anchors (2R), centres (2R), radii (R)
         and the active mask (R). ``A_k, B_k`` are casadi Jacobians of :func:`casadi_step`, the keep-out normals
@@ -397,24 +414,25 @@ class MPCSafetyFilter:
         csc = [None] * len(values)
         for entry, position in enumerate(self._entry_pos):
             csc[position] = values[entry]
-        return ca.Function("qp_data", [theta], [ca.vertcat(*csc), ca.vertcat(*offsets), ca.vertcat(*ko_rhs)])
+        self._n_a = len(csc)
+        return ca.Function("qp_data", [theta], [ca.vertcat(*csc, *offsets, *ko_rhs)])
 
     def _parameters(self, lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``q``, A's data (CSC order), ``l``, ``u`` of the QP for one linearisation."""
         H = self.config.horizon
         theta = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), lin.anchors.reshape(-1),
                                 lin.centres.reshape(-1), lin.radii, lin.active.astype(float)])
-        A_data, d, ko_rhs = self._qp_data(theta)
+        out = self._qp_data(theta).full().reshape(-1)  # one output: A data, then d (3H), then keep-out rhs (R)
+        A_data, d, ko_rhs = out[:self._n_a], out[self._n_a:self._n_a + 3 * H], out[self._n_a + 3 * H:]
         lo, hi = self._lo.copy(), self._hi.copy()
-        d = np.asarray(d).reshape(-1)
         lo[:3 * H] = hi[:3 * H] = d
-        lo[self._ko_row0:self._box_row0] = np.where(lin.active, np.asarray(ko_rhs).reshape(-1), -np.inf)
+        lo[self._ko_row0:self._box_row0] = np.where(lin.active, ko_rhs, -np.inf)
         lo[self._acc_row0:self._acc_row0 + 3] += lin.v0
         hi[self._acc_row0:self._acc_row0 + 3] += lin.v0
         q = self._q.copy()
         q[:3 * H] *= lin.x_prop.reshape(-1)
         q[3 * H:6 * H] *= lin.u_prop.reshape(-1)
-        return q, np.asarray(A_data).reshape(-1), lo, hi
+        return q, A_data, lo, hi
 
     def _constant_bounds(self) -> None:
         """Bounds and linear-cost factors that do not change between calls."""
@@ -462,17 +480,20 @@ class MPCSafetyFilter:
         points = _finite_points(obstacles.points)
         if len(points):
             dist = np.linalg.norm(points[None, :, :] - x_bar[1:, None, :2], axis=2)  # (H, P)
-            n = min(M, len(points))
-            nearest = np.argsort(dist, axis=1)[:, :n]  # nearest first, so in-range ones form a prefix
-            keep = np.take_along_axis(dist, nearest, axis=1) <= cfg.obstacle_range
-            rows = (base[:, None] + 1 + np.arange(n)[None, :])[keep]
-            centres[rows], active[rows] = points[nearest[keep]], True
-            radii[rows] = cfg.robot_radius + cfg.margin + cfg.backoff
-        anchors = x_bar[self._row_step, :2].copy()
-        # tunnelling: the segment start -> reference pose meets the disc; linearise at the start instead
-        along = np.clip(np.einsum("ri,ri->r", centres, anchors) / np.maximum(np.einsum("ri,ri->r", anchors, anchors),
-                                                                               1e-12), 0.0, 1.0)
-        crossing = active & (np.linalg.norm(along[:, None] * anchors - centres, axis=1) < radii)
+            for k in range(H):
+                rows = base[k] + 1 + np.arange(M)
+                chosen = select_points(points, dist[k], M, cfg.obstacle_range, cfg.point_separation)
+                n = len(chosen)
+                centres[rows[:n]], active[rows[:n]] = points[chosen], True
+                radii[rows[:n]] = cfg.robot_radius + cfg.margin + cfg.backoff
+        # linearise each disc at the point of the segment start -> reference pose nearest to it: the
+        # tangent half-space then contains that whole segment (stopping short stays feasible); if the
+        # segment crosses the disc (the reference "tunnelled"), at the start instead
+        reference = x_bar[self._row_step, :2]
+        along = np.clip(np.einsum("ri,ri->r", centres, reference)
+                        / np.maximum(np.einsum("ri,ri->r", reference, reference), 1e-12), 0.0, 1.0)
+        anchors = along[:, None] * reference
+        crossing = active & (np.linalg.norm(anchors - centres, axis=1) < radii)
         anchors[crossing] = 0.0
         # an anchor on a centre has no normal: step off it toward the start (or backwards)
         bad = active & (np.linalg.norm(anchors - centres, axis=1) < 1e-6)

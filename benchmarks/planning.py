@@ -1,0 +1,202 @@
+"""Planning benchmark: MPC safety-filter solve time vs casadi+ipopt, and flow-sampling latency.
+
+    python benchmarks/planning.py [--episodes 5] [--steps 100] [--random 200] [--repeats 200]
+
+MPC problems come from closed-loop duel episodes on a tiny kinematic stand-in (no simulator import):
+the tracker follows a walking target with the ``pursuit`` proposer through the ``mpc`` filter, an
+opponent robot starts 0.5 m ahead and wanders, walls are lidar points. Every call's first QP is
+recorded and re-solved, in episode order, by OSQP (the filter's own solver, warm-started) and by ipopt
+on the same instances (:class:`~comatrack.planning.mpc_reference.IpoptReference`), in the same run.
+A second set of adversarial random instances (opponent placed on the proposed path) is timed the same
+way. Flow latency: the default-size velocity network (untrained weights: latency does not depend on
+them), Euler sampling at 5 and 10 steps, batch 1 and 16.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from comatrack.contract import CONTROL_DT, MAX_SPEED, Obstacles, OpponentBelief, ProposerInput, RobotState, TargetBelief
+from comatrack.geometry import rotation, wrap_angle
+from comatrack.planning.condition import ConditionConfig, condition_dim
+from comatrack.planning.flow_model import FlowModelConfig, FlowWaypointModel
+from comatrack.planning.flow_proposer import FlowProposer, FlowProposerConfig
+from comatrack.planning.kinematics import rollout
+from comatrack.planning.mpc import Linearization, MPCConfig, MPCSafetyFilter
+from comatrack.planning.mpc_reference import IpoptReference
+from comatrack.planning.pursuit import PursuitProposer
+
+
+def room_points(half: float = 5.0, spacing: float = 0.1) -> np.ndarray:
+    """World points (M, 2) on the walls of a square room centred at the origin."""
+    s = np.arange(-half, half + 1e-9, spacing)
+    return np.vstack([np.column_stack([s, np.full_like(s, -half)]), np.column_stack([s, np.full_like(s, half)]),
+                      np.column_stack([np.full_like(s, -half), s]), np.column_stack([np.full_like(s, half), s])])
+
+
+def episode_problems(rng: np.random.Generator, mpc: MPCSafetyFilter, steps: int) -> tuple[list, list[float], dict]:
+    """Run one closed-loop episode; returns the first-QP instances, certify wall times and source counts."""
+    walls = room_points()
+    pose = np.array([-3.0, rng.uniform(-1, 1), 0.0])  # tracker (x, y, theta), world
+    velocity = np.zeros(3)
+    route = np.array([[rng.uniform(-1, 1), rng.uniform(-2, 2)], [3.5, rng.uniform(-3, 3)], [rng.uniform(-3, 3), 3.5]])
+    target = pose[:2] + np.array([2.0, 0.0])
+    leg = 0
+    opp = pose[:2] + np.array([0.5 + 2 * 0.3, 0.0])  # 0.5 m gap ahead of the tracker, radii 0.3 m
+    opp_vel = np.zeros(2)
+    proposer = PursuitProposer()
+    mpc.reset()
+    problems, times, sources = [], [], {}
+    for _ in range(steps):
+        # world -> robot frame
+        R = rotation(pose[2])
+        t_rel, o_rel = (target - pose[:2]) @ R, (opp - pose[:2]) @ R
+        heading = route[leg] - target
+        t_vel = 1.0 * heading / max(np.linalg.norm(heading), 1e-9)
+        belief = TargetBelief(t_rel, t_vel @ R, np.eye(4) * 0.02, True, 0, 1.0)
+        opponent = OpponentBelief(o_rel, opp_vel @ R, np.diag([0.01, 0.01, 0.04, 0.04]), True, 0)
+        points = (walls - pose[:2]) @ R
+        points = points[np.linalg.norm(points, axis=1) < 8.0]
+        inputs = ProposerInput((belief,), opponent, np.zeros(1), np.zeros(1), 10.0)
+        proposal = proposer.propose(inputs)
+        obstacles = Obstacles(opponent, points)
+        state = RobotState(velocity.copy())
+        problems.append(mpc.linearize(proposal, state, obstacles))
+        start = time.perf_counter()
+        plan = mpc.certify(proposal, state, obstacles)
+        times.append(time.perf_counter() - start)
+        sources[plan.source] = sources.get(plan.source, 0) + 1
+        # advance the world by one control step
+        velocity = plan.velocities[0]
+        pose = np.concatenate([pose[:2] + CONTROL_DT * rotation(pose[2] + 0.5 * CONTROL_DT * velocity[2]) @ velocity[:2],
+                               [wrap_angle(pose[2] + CONTROL_DT * velocity[2])]])
+        target = target + CONTROL_DT * t_vel
+        if np.linalg.norm(route[leg] - target) < 0.2:
+            leg = min(leg + 1, len(route) - 1)
+        opp_vel = np.clip(opp_vel + rng.normal(0, 0.3, 2), -1.0, 1.0)
+        opp = np.clip(opp + CONTROL_DT * opp_vel, -4.5, 4.5)
+    return problems, times, sources
+
+
+def random_problems(rng: np.random.Generator, mpc: MPCSafetyFilter, n: int) -> list[Linearization]:
+    """Adversarial instances: the opponent placed (with noise) where a random smooth proposal will be."""
+    vmax = np.array(MAX_SPEED)
+    out = []
+    for _ in range(n):
+        v = np.array([rng.uniform(0.0, 1.8), rng.uniform(-0.5, 0.5), rng.uniform(-1.0, 1.0)])
+        waypoints = rollout(np.clip(v + np.cumsum(rng.normal(0.0, 0.3, (5, 3)), axis=0), -vmax, vmax))
+        k = int(rng.integers(1, 6))
+        ov = rng.uniform(-1.0, 1.0, 2)
+        opponent = OpponentBelief(waypoints[k - 1, :2] + rng.normal(0.0, 0.2, 2) - ov * 0.2 * k, ov,
+                                  np.diag(rng.uniform(0.0, 0.02, 4)), True, 0)
+        out.append(mpc.linearize(waypoints, RobotState(v), Obstacles(opponent, rng.uniform(-4, 4, (30, 2)))))
+    return out
+
+
+def time_solvers(mpc: MPCSafetyFilter, reference: IpoptReference, problems: list[Linearization]) -> dict:
+    """Wall time (s) per instance of OSQP (parameter update + warm-started solve) and of ipopt."""
+    osqp_t, ipopt_t, diffs, agree = [], [], [], 0
+    for lin in problems:
+        start = time.perf_counter()
+        ours = mpc.solve_qp(lin)
+        osqp_t.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        u_ref, _, _, ok = reference.solve(lin)
+        ipopt_t.append(time.perf_counter() - start)
+        agree += ok == (ours.status == "solved")
+        if ok and ours.status == "solved":
+            diffs.append(float(np.max(np.abs(ours.u - u_ref))))
+    return {"osqp": np.array(osqp_t), "ipopt": np.array(ipopt_t), "max_diff": max(diffs, default=float("nan")),
+            "agree": agree, "n": len(problems), "solved": len(diffs)}
+
+
+def pct(values: np.ndarray, q: float) -> float:
+    return float(np.percentile(values, q)) * 1e3
+
+
+def report_mpc(name: str, result: dict) -> None:
+    o, i = result["osqp"], result["ipopt"]
+    print(f"  {name}: {result['n']} QPs ({result['solved']} feasible; OSQP and ipopt agree on feasibility "
+          f"{result['agree']}/{result['n']}; max |u_osqp - u_ipopt| = {result['max_diff']:.1e})")
+    print(f"    OSQP   p50 {pct(o, 50):7.3f} ms   p99 {pct(o, 99):7.3f} ms")
+    print(f"    ipopt  p50 {pct(i, 50):7.3f} ms   p99 {pct(i, 99):7.3f} ms")
+    print(f"    ratio ipopt/OSQP: p50 {np.percentile(i, 50) / np.percentile(o, 50):6.1f}x   "
+          f"p99 {np.percentile(i, 99) / np.percentile(o, 99):6.1f}x")
+
+
+def flow_latency(repeats: int) -> dict:
+    """p50 latency (ms) of Euler sampling for (steps, batch) in {5, 10} x {1, 16}, and of ``propose``."""
+    condition = ConditionConfig()
+    torch.manual_seed(0)
+    model = FlowWaypointModel(FlowModelConfig(cond_dim=condition_dim(condition))).eval()
+    generator = torch.Generator().manual_seed(0)
+    out = {}
+    for steps in (5, 10):
+        for batch in (1, 16):
+            cond = torch.randn(batch, model.config.cond_dim, generator=generator)
+            model.sample(cond, steps, generator)  # warm-up
+            times = []
+            for _ in range(repeats):
+                start = time.perf_counter()
+                model.sample(cond, steps, generator)
+                times.append(time.perf_counter() - start)
+            out[(steps, batch)] = (pct(np.array(times), 50), pct(np.array(times), 99))
+    proposer = FlowProposer(FlowProposerConfig(n_steps=10), model=model)
+    angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    inputs = ProposerInput(tuple(TargetBelief(np.array([3.0, 0.1 * i]), np.array([0.5, 0.0]), np.eye(4) * 0.02, True, 0,
+                                              0.9) for i in range(8)),
+                           OpponentBelief(np.array([1.0, 1.0]), np.zeros(2), np.eye(4) * 0.01, True, 0),
+                           np.full(360, 6.0), angles, 10.0)
+    proposer.propose(inputs)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        proposer.propose(inputs)
+        times.append(time.perf_counter() - start)
+    out["propose"] = (pct(np.array(times), 50), pct(np.array(times), 99))
+    return out
+
+
+def run(episodes: int = 5, steps: int = 100, random: int = 200, repeats: int = 200, seed: int = 0) -> dict:
+    """Run the benchmark, print its figures and return them."""
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(seed)
+    config = MPCConfig()
+    mpc, reference = MPCSafetyFilter(config), IpoptReference(config)
+    problems, certify_times, sources = [], [], {}
+    for _ in range(episodes):
+        p, t, s = episode_problems(rng, mpc, steps)
+        problems += p
+        certify_times += t
+        for k, v in s.items():
+            sources[k] = sources.get(k, 0) + v
+    closed_loop = time_solvers(mpc, reference, problems)
+    adversarial = time_solvers(mpc, reference, random_problems(rng, mpc, random))
+    flow = flow_latency(repeats)
+    ct = np.array(certify_times)
+    print("MPC safety filter (casadi model, OSQP QP; H=5, dt=0.2 s)")
+    print(f"  certify() wall time over {len(ct)} closed-loop calls: p50 {pct(ct, 50):.3f} ms  p99 {pct(ct, 99):.3f} ms"
+          f"  (plans by source: {sources})")
+    report_mpc("closed-loop duel episodes, first QP of each call", closed_loop)
+    report_mpc("adversarial random instances", adversarial)
+    print("Flow proposer sampling latency (default net: hidden 256, depth 3; torch threads 1)")
+    for (steps_, batch), (p50, p99) in ((k, v) for k, v in flow.items() if k != "propose"):
+        print(f"  Euler {steps_:2d} steps, batch {batch:2d}: p50 {p50:6.2f} ms  p99 {p99:6.2f} ms")
+    print(f"  FlowProposer.propose (encode + 10 steps, batch 1): p50 {flow['propose'][0]:.2f} ms  "
+          f"p99 {flow['propose'][1]:.2f} ms")
+    return {"certify": ct, "closed_loop": closed_loop, "adversarial": adversarial, "flow": flow, "sources": sources}
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--random", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    run(args.episodes, args.steps, args.random, args.repeats, args.seed)
