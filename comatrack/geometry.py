@@ -5,11 +5,15 @@ Poses are ``(x, y, theta)`` arrays in metres and radians; angles are wrapped to 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
     """Wrap angle(s) in radians to (-pi, pi]."""
+    if isinstance(angle, (float, int)):
+        return math.pi - (math.pi - angle) % (2.0 * math.pi)
     wrapped = np.pi - np.mod(np.pi - np.asarray(angle, dtype=float), 2.0 * np.pi)
     return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
 

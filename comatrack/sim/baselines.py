@@ -48,10 +48,10 @@ class GTServo:
         self._last_side = 0.0
 
     def __call__(self, observation: Any, info: Mapping[str, Any]) -> np.ndarray:
-        segmentation = info.get("segmentation")
-        if segmentation is None:
-            raise ValueError("gt-servo needs info['segmentation']: run the env with sensors='all'")
-        front = np.asarray(segmentation)[0]
+        segmentation = info.get("segmentation") or {}
+        if "front" not in segmentation:
+            raise ValueError("gt-servo needs info['segmentation']['front']: run the env with sensors='all'")
+        front = np.asarray(segmentation["front"])
         height, width = front.shape
         box = target_box(front, int(info["target_seg_id"]))
         cfg = self.config

@@ -5,7 +5,8 @@ rad, ``lidar_max_range`` (1,), ``odometry`` (3,), ``intrinsics`` (4, 3, 3), ``ex
 ``image_size`` (2,), ``instruction`` (Text), and ``segmentation`` (4, H, W) only with
 ``observe_segmentation=True``. Action: Box [-1, 1]^3, body velocity ``(vx, vy, wz)`` normalised by
 ``MAX_SPEED``; an action outside the box is clipped, one with NaN raises ``ValueError``.
-``info`` holds the privileged state (true poses, people, segmentation, the metric step record) and,
+``info`` holds the privileged state (true poses, people, ``segmentation``: view -> (H, W) mask of the views
+rendered with one — the front view at least — and the metric step record) and,
 on the last step, ``outcome`` and ``reference_length``.
 """
 
@@ -212,7 +213,7 @@ class TrackEnv(gym.Env):
             return policy(None, None)
         obs, masks = self.sim.observe(OPPONENT)
         info = self.sim.privileged(OPPONENT)
-        info["segmentation"] = np.stack([masks[v] for v in VIEWS]) if masks else None
+        info["segmentation"] = dict(masks)
         return policy(obs, info)
 
     def _info(self, record) -> dict[str, Any]:
@@ -221,7 +222,7 @@ class TrackEnv(gym.Env):
         info["episode_index"] = self.episode_index
         info["instruction"] = self.episode.instruction
         if self._masks:
-            info["segmentation"] = np.stack([self._masks[v] for v in VIEWS])
+            info["segmentation"] = dict(self._masks)
         if record is not None:
             info["step_record"] = {"distance": record.distance, "target_pixel_fraction": record.target_pixel_fraction,
                                    "target_stopped": record.target_stopped, "robot_contact": record.robot_contact,

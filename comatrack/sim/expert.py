@@ -69,17 +69,17 @@ class Expert:
 
     # -- goal -----------------------------------------------------------------------------------
     def goal(self) -> np.ndarray:
-        """The point ``follow_distance`` behind the target along its trail (or the robot if the trail is short)."""
-        trail = self.sim.trails["target"]
-        remaining = self.config.follow_distance
-        point = trail[-1]
-        for previous in reversed(trail[:-1]):
-            segment = float(np.linalg.norm(point - previous))
-            if segment >= remaining:
-                return point + (previous - point) * (remaining / max(segment, 1e-9))
-            remaining -= segment
-            point = previous
-        # short trail: stand off along the line of sight instead
+        """Where to stand: ``follow_distance`` behind the target along its trail; closer along the trail
+        when a wall hides the target from there; on the line of sight when the trail folds back."""
+        target_xy = self.sim.target.position
+        goal = self._trail_point(self.config.follow_distance)
+        if not segment_clear(self.sim.scene, goal, target_xy, 0.05):
+            goal = self._trail_point(0.65 * self.config.follow_distance)
+        if np.linalg.norm(goal - target_xy) < 0.6 * self.config.follow_distance:
+            goal = self._line_of_sight_point()
+        return goal
+
+    def _line_of_sight_point(self) -> np.ndarray:
         robot_xy = self.sim.robots[self.robot].pose[:2]
         target_xy = self.sim.target.position
         offset = robot_xy - target_xy
@@ -87,6 +87,19 @@ class Expert:
         if distance < 1e-6:
             return robot_xy.copy()
         return target_xy + offset / distance * self.config.follow_distance
+
+    def _trail_point(self, behind: float) -> np.ndarray:
+        """The point ``behind`` metres back along the target's trail (the line-of-sight point if shorter)."""
+        trail = self.sim.trails["target"]
+        remaining = behind
+        point = trail[-1]
+        for previous in reversed(trail[:-1]):
+            segment = float(np.linalg.norm(point - previous))
+            if segment >= remaining:
+                return point + (previous - point) * (remaining / max(segment, 1e-9))
+            remaining -= segment
+            point = previous
+        return self._line_of_sight_point()
 
     # -- acting ---------------------------------------------------------------------------------
     def act(self) -> ExpertAction:

@@ -63,7 +63,7 @@ class _Attempt(Exception):
 def _target(scene: Scene, rng: np.random.Generator) -> tuple[PersonSpec, np.ndarray]:
     """The target's route of 1-3 waypoints through other rooms, sized to finish well within 300 steps."""
     speed = round(float(rng.uniform(0.5, 1.5)), 3)
-    budget = speed * 24.0  # metres it can walk in 24 s, leaving time to wait and stop before the cap
+    budget = speed * 21.0  # metres it can walk in 21 s, leaving time to wait and stop before the cap
     start = _random_free_point(scene, rng, 0.7)
     waypoints, polyline = [], [start]
     position = start

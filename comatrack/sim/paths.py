@@ -60,10 +60,17 @@ def astar(free: np.ndarray, start: tuple[int, int], goal: tuple[int, int],
 
 def segment_clear(scene: Scene, a: np.ndarray, b: np.ndarray, radius: float) -> bool:
     """True when a disc of ``radius`` (m) can slide from ``a`` to ``b`` without touching a block."""
-    length = float(np.linalg.norm(np.asarray(b) - np.asarray(a)))
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    length = float(np.hypot(*(b - a)))
     n = max(2, int(np.ceil(length / (GRID_RESOLUTION / 2))) + 1)
-    points = np.linspace(a, b, n)
-    return bool(np.all(scene.clearances(points) > radius))
+    points = a + (b - a) * np.linspace(0.0, 1.0, n)[:, None]
+    rows = np.clip((points[:, 1] / GRID_RESOLUTION).astype(int), 0, scene.clearance.shape[0] - 1)
+    cols = np.clip((points[:, 0] / GRID_RESOLUTION).astype(int), 0, scene.clearance.shape[1] - 1)
+    grid = scene.clearance[rows, cols]
+    if np.any(grid < radius - 0.1):
+        return False
+    unsure = grid <= radius + 0.1  # the grid is within half a cell diagonal of the exact distance
+    return bool(not np.any(unsure) or np.all(scene.clearances(points[unsure]) > radius))
 
 
 def smooth(scene: Scene, points: np.ndarray, radius: float) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -79,17 +80,24 @@ class Walker:
     waited: int = 0
     blocked_steps: int = 0
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    _paths: dict = field(default_factory=dict, repr=False)
 
     @property
     def stopped(self) -> bool:
         return self.state == "stopped"
 
     def plan_leg(self, scene: Scene, free: np.ndarray) -> bool:
-        """Plan the path to route point ``leg``; False if it is unreachable."""
+        """Plan the path to route point ``leg``; False if it is unreachable. Paths between two route
+        points are cached, so a looping walker plans each leg once."""
         goal = self.route[self.leg]
-        path = plan_path(scene, self.position, goal, self.radius + 0.05, keep_away=0.6, free=free)
+        key = (tuple(np.round(self.position, 1)), tuple(np.round(goal, 1)))
+        path = self._paths.get(key)
         if path is None:
-            return False
+            path = plan_path(scene, self.position, goal, self.radius + 0.05, keep_away=0.6, free=free)
+            if path is None:
+                return False
+            self._paths[key] = path
+            self._paths[key[::-1]] = path[::-1].copy()
         self.path, self.path_index = path, 1
         return True
 
@@ -109,13 +117,14 @@ class Walker:
                 return
         target = self.path[self.path_index]
         delta = target - self.position
-        distance = float(np.linalg.norm(delta))
+        distance = math.hypot(delta[0], delta[1])
         if distance < 1e-6:
             self.path_index += 1
             return
         direction = delta / distance
-        heading_error = abs(wrap_angle(np.arctan2(direction[1], direction[0]) - self.yaw))
-        speed = self.speed * float(np.clip(np.cos(heading_error), 0.3, 1.0))
+        desired_yaw = math.atan2(direction[1], direction[0])
+        heading_error = abs(wrap_angle(desired_yaw - self.yaw))
+        speed = self.speed * min(max(math.cos(heading_error), 0.3), 1.0)
         speed *= self._crowding_factor(direction, others)
         step = min(speed * dt, distance)
         candidate = self.position + direction * step
@@ -127,11 +136,10 @@ class Walker:
             self.blocked_steps = 0
             self.velocity = (candidate - self.position) / dt
             self.position = candidate
-            if np.linalg.norm(target - self.position) < 0.15:
+            if math.hypot(*(target - self.position)) < 0.15:
                 self.path_index += 1
-        desired_yaw = float(np.arctan2(direction[1], direction[0]))
-        turn = float(np.clip(wrap_angle(desired_yaw - self.yaw), -4.0 * dt, 4.0 * dt))
-        self.yaw = float(wrap_angle(self.yaw + turn))
+        turn = min(max(wrap_angle(desired_yaw - self.yaw), -4.0 * dt), 4.0 * dt)
+        self.yaw = wrap_angle(self.yaw + turn)
 
     def _next_leg(self, scene: Scene, free: np.ndarray) -> None:
         if self.leg + 1 < len(self.route):
@@ -150,27 +158,30 @@ class Walker:
         factor = 1.0
         for position, radius, priority in others:
             offset = position - self.position
-            gap = float(np.linalg.norm(offset)) - radius - self.radius
+            gap = math.hypot(offset[0], offset[1]) - radius - self.radius
+            if gap > 1.0:
+                continue
             ahead = float(offset @ direction)
-            if ahead > 0 and gap < 1.0 and ahead > 0.7 * (gap + radius + self.radius):
-                factor = min(factor, 0.35 if priority else 0.6)
+            reach = 1.0 if self.loop else 0.5  # the target walks on; others make way for it
+            if ahead > 0 and gap < reach and ahead > 0.7 * (gap + radius + self.radius):
+                factor = min(factor, 0.35 if priority else 0.6 if self.loop else 0.8)
         return factor
 
     def _clear(self, candidate: np.ndarray, scene: Scene, others: list[tuple[np.ndarray, float, bool]]) -> bool:
-        if scene.clearance_at(candidate) <= self.radius:
+        if not scene.is_clear(candidate, self.radius):
             return False
+        x, y = float(candidate[0]), float(candidate[1])
         for position, radius, _ in others:
-            current = float(np.linalg.norm(position - self.position))
-            new = float(np.linalg.norm(position - candidate))
-            if new < radius + self.radius + 0.05 and new <= current:
+            new = math.hypot(position[0] - x, position[1] - y)
+            if new < radius + self.radius + 0.05 and new <= math.hypot(*(position - self.position)):
                 return False
         return True
 
     def _sidestep(self, direction: np.ndarray, step: float, scene: Scene,
                   others: list[tuple[np.ndarray, float, bool]]) -> np.ndarray | None:
         normal = np.array([-direction[1], direction[0]])
-        for lateral in (0.6, -0.6, 1.0, -1.0):
-            candidate = self.position + step * (0.5 * direction + lateral * normal)
+        for forward, lateral in ((0.5, 0.6), (0.5, -0.6), (0.0, 1.0), (0.0, -1.0), (-0.4, 0.8), (-0.4, -0.8)):
+            candidate = self.position + max(step, 0.03) * (forward * direction + lateral * normal)
             if self._clear(candidate, scene, others):
                 return candidate
         return None

@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -53,6 +54,8 @@ class SimConfig:
             raise ValueError(f"sensors={self.sensors!r} is not one of {SENSOR_MODES}")
         if self.metric_source not in METRIC_SOURCES:
             raise ValueError(f"metric_source={self.metric_source!r} is not one of {METRIC_SOURCES}")
+        if self.observe_segmentation and self.sensors != "all":
+            raise ValueError("observe_segmentation=True needs sensors='all' (masks come from the rendered views)")
         if self.substeps < 1:
             raise ValueError(f"substeps={self.substeps} must be at least 1")
         if self.odometry_noise < 0:
@@ -83,6 +86,7 @@ class TrackingSim:
         self._odometry: dict[str, np.ndarray] = {}
         self._people_free: np.ndarray | None = None
         self._last_front: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
+        self._appearances: dict[str, dict] = {}
 
     # -- episode set-up ---------------------------------------------------------------------------
     def load(self, episode: Episode, seed: int | None = None) -> None:
@@ -108,6 +112,7 @@ class TrackingSim:
         self.step_count = 0
         self.contacts = {name: set() for name in self.robots}
         self._odometry = {name: np.zeros(3) for name in self.robots}
+        self._appearances = {w.name: w.appearance.to_dict() for w in self.walkers}
         self.trails = {w.name: [w.position.copy()] for w in self.walkers}
         self.trails.update({name: [r.pose[:2].copy()] for name, r in self.robots.items()})
         self._last_front = {}
@@ -149,18 +154,17 @@ class TrackingSim:
 
     def _robot_contact(self, me: str, xy: np.ndarray) -> str | None:
         radius = self.robots[me].radius
+        x, y = float(xy[0]), float(xy[1])
         for walker in self.walkers:
-            if np.hypot(*(walker.position - xy)) < radius + walker.radius:
+            if math.hypot(walker.position[0] - x, walker.position[1] - y) < radius + walker.radius:
                 return "person"
         for name, other in self.robots.items():
-            if name != me and np.hypot(*(other.pose[:2] - xy)) < radius + other.radius:
+            if name != me and math.hypot(other.pose[0] - x, other.pose[1] - y) < radius + other.radius:
                 return "robot"
-        distances = np.abs(xy - self.scene._centers) - self.scene._halves
-        clearance = np.linalg.norm(np.maximum(distances, 0.0), axis=1) + np.minimum(distances.max(axis=1), 0.0)
-        nearest = int(np.argmin(clearance))
-        if clearance[nearest] < radius:
-            return "wall" if self.scene.blocks[nearest].kind == "wall" else "furniture"
-        return None
+        if self.scene.is_clear(xy, radius):
+            return None
+        index, _ = self.scene.nearest_block(xy)
+        return "wall" if self.scene.blocks[index].kind == "wall" else "furniture"
 
     def _advance_odometry(self, name: str, before: np.ndarray, after: np.ndarray) -> None:
         increment = relative_pose(after, before)
@@ -177,9 +181,10 @@ class TrackingSim:
             self.world.set_pose(name, *robot.pose)
 
     # -- sensing --------------------------------------------------------------------------------
-    def render_views(self, robot: str, views: tuple[str, ...] = VIEWS, segmentation: bool = False
+    def render_views(self, robot: str, views: tuple[str, ...] = VIEWS, segmentation: tuple[str, ...] = ()
                      ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-        """RGB images and (optionally) masks of ``views`` from ``robot``, its own body hidden."""
+        """RGB images of ``views`` and masks of the views in ``segmentation``, seen from ``robot`` with its
+        own body hidden."""
         pose = self.robots[robot].pose
         self.world.set_pose(robot, -100.0, -100.0, 0.0)
         images, masks = {}, {}
@@ -187,7 +192,7 @@ class TrackingSim:
         try:
             for view in views:
                 rgb, mask = self.world.render(view_matrix(pose, view, cam), self._projection, cam.width, cam.height,
-                                              segmentation)
+                                              view in segmentation)
                 images[view] = rgb
                 if mask is not None:
                     masks[view] = mask
@@ -210,7 +215,8 @@ class TrackingSim:
         obs: dict[str, np.ndarray | str] = {}
         masks: dict[str, np.ndarray] = {}
         if cfg.sensors == "all":
-            images, masks = self.render_views(robot, segmentation=True)
+            seg_views = VIEWS if cfg.observe_segmentation else ("front",)
+            images, masks = self.render_views(robot, segmentation=seg_views)
             obs["rgb"] = np.stack([images[v] for v in VIEWS])
             self._last_front[robot] = (images["front"], masks["front"])
         else:
@@ -227,8 +233,6 @@ class TrackingSim:
         obs["image_size"] = np.array([cam.width, cam.height], dtype=np.int64)
         obs["instruction"] = self.episode.instruction
         if cfg.observe_segmentation:
-            if not masks:
-                masks = {v: np.zeros((cam.height, cam.width), dtype=np.int32) for v in VIEWS}
             obs["segmentation"] = np.stack([masks[v] for v in VIEWS]).astype(np.int32)
         return obs, masks
 
@@ -236,7 +240,7 @@ class TrackingSim:
         """The front camera's segmentation mask (H, W) from ``robot`` (rendered once per step)."""
         cached = self._last_front.get(robot)
         if cached is None or cached[1] is None:
-            images, masks = self.render_views(robot, ("front",), segmentation=True)
+            images, masks = self.render_views(robot, ("front",), segmentation=("front",))
             cached = (images["front"], masks["front"])
             self._last_front[robot] = cached
         return cached[1]
@@ -289,7 +293,7 @@ class TrackingSim:
     def privileged(self, robot: str = TRACKER) -> dict[str, object]:
         """True state for ``info``: poses, people, the target's segmentation value and contacts."""
         people = [{"name": w.name, "seg_id": self.world.segmentation_value(w.name), "position": w.position.copy(),
-                   "yaw": w.yaw, "velocity": w.velocity.copy(), "appearance": w.appearance.to_dict(),
+                   "yaw": w.yaw, "velocity": w.velocity.copy(), "appearance": self._appearances[w.name],
                    "is_target": w is self.target} for w in self.walkers]
         info: dict[str, object] = {
             "robot_pose": self.robots[robot].pose.copy(),
