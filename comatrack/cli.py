@@ -35,10 +35,11 @@ def _generate(args: argparse.Namespace) -> int:
 def _video(args: argparse.Namespace) -> int:
     import imageio.v2 as imageio
 
-    from comatrack.sim.bench import _make_env, BenchConfig, policy_spec
+    from comatrack.sim.bench import BenchConfig, make_env, policy_spec
 
     config = BenchConfig(suite=args.suite, split=args.split, policy=args.policy, episodes_file=args.episodes_file)
-    env = _make_env(config)
+    env = make_env(config)
+    env.max_steps_override = args.max_steps
     env.render_mode = "rgb_array"
     policy = policy_spec(args.policy).factory(env, "tracker")
     obs, info = env.reset(options={"episode_index": args.episode})
@@ -95,6 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     video.add_argument("--episode", type=int, default=0)
     video.add_argument("--policy", default="expert")
     video.add_argument("--out", default="episode.mp4")
+    video.add_argument("--max-steps", type=int, default=None, help="stop the episode after this many steps")
     video.set_defaults(run=_video)
     return parser
 

@@ -50,7 +50,7 @@ class GTServo:
     def __call__(self, observation: Any, info: Mapping[str, Any]) -> np.ndarray:
         segmentation = info.get("segmentation") or {}
         if "front" not in segmentation:
-            raise ValueError("gt-servo needs info['segmentation']['front']: run the env with sensors='all'")
+            raise ValueError("gt-servo needs info['segmentation']['front']: run the env with sensors='all' or 'front'")
         front = np.asarray(segmentation["front"])
         height, width = front.shape
         box = target_box(front, int(info["target_seg_id"]))

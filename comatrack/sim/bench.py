@@ -37,7 +37,7 @@ class PolicySpec:
 POLICIES: dict[str, PolicySpec] = {
     "expert": PolicySpec(lambda env, robot: Expert(env.sim, robot, ExpertConfig(
         follow_distance=2.25 if robot != OPPONENT else 1.25)), sensors="none"),
-    "gt-servo": PolicySpec(lambda env, robot: GTServo(), sensors="all"),
+    "gt-servo": PolicySpec(lambda env, robot: GTServo(), sensors="front"),
 }
 
 
@@ -70,11 +70,13 @@ class BenchConfig:
 _WORKER: dict[str, Any] = {}
 
 
-def _make_env(config: BenchConfig) -> TrackEnv:
+def make_env(config: BenchConfig) -> TrackEnv:
+    """The env a benchmark of ``config`` runs in, with the sensors its policies need."""
     spec = policy_spec(config.policy)
     opponent_name = config.opponent_policy or config.policy
     opponent_spec = policy_spec(opponent_name)
-    sensors = "all" if "all" in (spec.sensors, opponent_spec.sensors) else spec.sensors
+    needs = {spec.sensors, opponent_spec.sensors if config.suite == "duel-competitive" else "none"}
+    sensors = next(mode for mode in ("all", "front", "lidar", "none") if mode in needs)
     env = TrackEnv(suite=config.suite, split=config.split, episodes=config.episodes_file, sensors=sensors,
                    observe_segmentation=spec.observe_segmentation)
     if config.suite == "duel-competitive":
@@ -83,7 +85,7 @@ def _make_env(config: BenchConfig) -> TrackEnv:
 
 
 def _init_worker(config: BenchConfig) -> None:
-    env = _make_env(config)
+    env = make_env(config)
     _WORKER["env"] = env
     _WORKER["policy"] = policy_spec(config.policy).factory(env, "tracker")
 

@@ -26,7 +26,7 @@ from comatrack.sim.world import World
 
 TRACKER, OPPONENT = "tracker", "opponent"
 ROBOT_COLOURS = {TRACKER: (0.85, 0.85, 0.88), OPPONENT: (0.95, 0.45, 0.05)}
-SENSOR_MODES = ("all", "lidar", "none")
+SENSOR_MODES = ("all", "front", "lidar", "none")
 METRIC_SOURCES = ("segmentation", "analytic")
 
 
@@ -34,8 +34,9 @@ METRIC_SOURCES = ("segmentation", "analytic")
 class SimConfig:
     """Simulation options.
 
-    ``sensors``: "all" renders the four RGB views and casts the lidar; "lidar" only casts the lidar;
-    "none" is the state-only mode (no rendering, no rays). ``metric_source``: "segmentation" counts the
+    ``sensors``: "all" renders the four RGB views and casts the lidar; "front" renders only the front
+    view (the others read black) and casts the lidar; "lidar" only casts the lidar; "none" is the
+    state-only mode (no rendering, no rays). ``metric_source``: "segmentation" counts the
     target's pixels in a rendered front-camera mask (EVT-Bench's rule); "analytic" estimates the share
     from the target's projected silhouette and a few occlusion rays (for state-only runs).
     ``odometry_noise``: std of the multiplicative noise on each step's odometry increment.
@@ -214,14 +215,15 @@ class TrackingSim:
         cam = cfg.camera
         obs: dict[str, np.ndarray | str] = {}
         masks: dict[str, np.ndarray] = {}
-        if cfg.sensors == "all":
-            seg_views = VIEWS if cfg.observe_segmentation else ("front",)
-            images, masks = self.render_views(robot, segmentation=seg_views)
-            obs["rgb"] = np.stack([images[v] for v in VIEWS])
+        if cfg.sensors in ("all", "front"):
+            views = VIEWS if cfg.sensors == "all" else ("front",)
+            images, masks = self.render_views(robot, views, VIEWS if cfg.observe_segmentation else ("front",))
+            black = np.zeros((cam.height, cam.width, 3), dtype=np.uint8)
+            obs["rgb"] = np.stack([images.get(v, black) for v in VIEWS])
             self._last_front[robot] = (images["front"], masks["front"])
         else:
             obs["rgb"] = np.zeros((4, cam.height, cam.width, 3), dtype=np.uint8)
-        if cfg.sensors in ("all", "lidar"):
+        if cfg.sensors in ("all", "front", "lidar"):
             obs["lidar"] = self.lidar(robot)
         else:
             obs["lidar"] = np.full(cfg.lidar.rays, cfg.lidar.max_range, dtype=np.float32)

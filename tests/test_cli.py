@@ -1,0 +1,48 @@
+"""The command line: episodes generate, bench (with resume) and video, on tiny budgets."""
+
+import json
+
+import pytest
+
+from comatrack.cli import main
+from comatrack.sim.episodes import load_episodes
+
+
+@pytest.fixture(scope="module")
+def episodes_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("eps") / "stt.json"
+    assert main(["episodes", "generate", "--suite", "stt", "--split", "val", "--seed", "3", "--count", "2",
+                 "--out", str(path), "--quiet"]) == 0
+    return path
+
+
+def test_generate_writes_a_valid_file_with_expert_reference_lengths(episodes_file):
+    episodes = load_episodes(episodes_file)
+    assert len(episodes) == 2 and all(e.reference_length > 1 for e in episodes)
+
+
+def test_bench_writes_outputs_and_resumes(tmp_path, episodes_file, capsys):
+    out = tmp_path / "run"
+    args = ["bench", "--suite", "stt", "--split", "val", "--policy", "expert", "--episodes-file", str(episodes_file),
+            "--out", str(out), "--quiet"]
+    assert main(args + ["--episodes", "1"]) == 0
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 1
+    assert main(args) == 0  # resumes: only the second episode runs
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert [json.loads(line)["episode_index"] for line in lines] == [0, 1]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["episodes"] == 2 and {"SR", "TR", "CR", "SR_ci"} <= set(summary)
+    assert "| stt | val | expert | 2 |" in (out / "summary.md").read_text()
+    assert "SR " in capsys.readouterr().out
+
+
+def test_bench_rejects_unknown_policy(tmp_path, capsys):
+    assert main(["bench", "--suite", "stt", "--policy", "telepathy", "--out", str(tmp_path), "--quiet"]) == 2
+    assert "valid policies" in capsys.readouterr().err
+
+
+def test_video(tmp_path, episodes_file):
+    out = tmp_path / "ep.mp4"
+    assert main(["video", "--suite", "stt", "--split", "val", "--episodes-file", str(episodes_file), "--episode", "0",
+                 "--max-steps", "15", "--out", str(out)]) == 0
+    assert out.stat().st_size > 1000
