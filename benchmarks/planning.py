@@ -15,6 +15,7 @@ them), Euler sampling at 5 and 10 steps, batch 1 and 16.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -98,18 +99,20 @@ def random_problems(rng: np.random.Generator, mpc: MPCSafetyFilter, n: int) -> l
 
 
 def time_solvers(mpc: MPCSafetyFilter, reference: IpoptReference, problems: list[Linearization]) -> dict:
-    """Wall time (s) per instance of OSQP (parameter update + warm-started solve) and of ipopt."""
-    osqp_t, ipopt_t, diffs, agree = [], [], [], 0
+    """Wall time (s) per instance of OSQP (parameter update + warm-started solve; one pass over the
+    instances in order) and of ipopt (a second pass), plus their agreement."""
+    osqp_t, ipopt_t, ours, theirs = [], [], [], []
     for lin in problems:
         start = time.perf_counter()
-        ours = mpc.solve_qp(lin)
+        ours.append(mpc.solve_qp(lin))
         osqp_t.append(time.perf_counter() - start)
+    for lin in problems:
         start = time.perf_counter()
-        u_ref, _, _, ok = reference.solve(lin)
+        theirs.append(reference.solve(lin))
         ipopt_t.append(time.perf_counter() - start)
-        agree += ok == (ours.status == "solved")
-        if ok and ours.status == "solved":
-            diffs.append(float(np.max(np.abs(ours.u - u_ref))))
+    agree = sum(ok == (sol.status == "solved") for sol, (_, _, _, ok) in zip(ours, theirs))
+    diffs = [float(np.max(np.abs(sol.u - u_ref))) for sol, (u_ref, _, _, ok) in zip(ours, theirs)
+             if ok and sol.status == "solved"]
     return {"osqp": np.array(osqp_t), "ipopt": np.array(ipopt_t), "max_diff": max(diffs, default=float("nan")),
             "agree": agree, "n": len(problems), "solved": len(diffs)}
 
@@ -178,6 +181,7 @@ def run(episodes: int = 5, steps: int = 100, random: int = 200, repeats: int = 2
     adversarial = time_solvers(mpc, reference, random_problems(rng, mpc, random))
     flow = flow_latency(repeats)
     ct = np.array(certify_times)
+    print(f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (compare ratios, not ms)")
     print("MPC safety filter (casadi model, OSQP QP; H=5, dt=0.2 s)")
     print(f"  certify() wall time over {len(ct)} closed-loop calls: p50 {pct(ct, 50):.3f} ms  p99 {pct(ct, 99):.3f} ms"
           f"  (plans by source: {sources})")

@@ -94,10 +94,10 @@ class MPCConfig:
     """Largest slack (m) still certified; above it the fallback runs."""
     clearance_tolerance: float = 1e-3
     """Allowed violation of a keep-out radius by the nonlinear rollout (m)."""
-    sqp_iterations: int = 6
+    sqp_iterations: int = 5
     """Most QP solves per call, each re-linearised at the last iterate; the certified iterate of least
     tracking cost is kept."""
-    sqp_tolerance: float = 1e-3
+    sqp_tolerance: float = 1e-2
     """Stop iterating when the iterate moves the velocities by less than this (max abs, m/s or rad/s)."""
     eps_abs: float = 1e-6
     """OSQP absolute tolerance."""
@@ -105,11 +105,13 @@ class MPCConfig:
     """OSQP relative tolerance."""
     max_iter: int = 4000
     """OSQP iteration cap."""
+    check_termination: int = 10
+    """OSQP checks convergence every this many iterations."""
     polish: bool = True
     """OSQP solution polishing (active-set refinement)."""
 
     def __post_init__(self) -> None:
-        for name in ("horizon", "n_obstacle_points", "sqp_iterations", "max_iter"):
+        for name in ("horizon", "n_obstacle_points", "sqp_iterations", "max_iter", "check_termination"):
             _checks.positive_int(name, getattr(self, name))
         for name in ("dt", "robot_radius", "obstacle_range", "slack_linear", "slack_quadratic", "eps_abs", "sqp_tolerance",
                      "weight_position", "weight_heading"):
@@ -249,15 +251,19 @@ def project_velocities(u: np.ndarray, v0: np.ndarray, config: MPCConfig) -> np.n
 def select_points(points: np.ndarray, dist: np.ndarray, count: int, max_range: float, separation: float) -> np.ndarray:
     """Indices of up to ``count`` points nearest first (``dist`` (P,) m), within ``max_range``, each at
     least ``separation`` from those already chosen (so one wall patch does not take every row)."""
-    order = np.argsort(dist)[:16 * count]  # scanning the nearest few suffices, and bounds the loop
+    order = np.argsort(dist)[:16 * count]  # scanning the nearest few suffices, and bounds the work
     order = order[dist[order] <= max_range]
+    if len(order) == 0:
+        return order
+    candidates = points[order]
+    apart = np.linalg.norm(candidates[:, None] - candidates[None], axis=2) >= separation
+    available = np.ones(len(order), dtype=bool)
     chosen: list[int] = []
-    for index in order:
-        if all(np.hypot(*(points[index] - points[j])) >= separation for j in chosen):
-            chosen.append(int(index))
-            if len(chosen) == count:
-                break
-    return np.array(chosen, dtype=int)
+    while len(chosen) < count and available.any():
+        first = int(np.argmax(available))  # nearest still available
+        chosen.append(first)
+        available &= apart[first]
+    return order[chosen]
 
 
 def plan_cost(u: np.ndarray, poses: np.ndarray, lin: Linearization, config: MPCConfig) -> float:
@@ -363,7 +369,7 @@ class MPCSafetyFilter:
         self._solver.setup(
             P, q, sp.csc_matrix((A_data, pattern.indices, pattern.indptr), shape=pattern.shape), lo, hi,
             verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
-            polishing=cfg.polish, warm_starting=True,
+            polishing=cfg.polish, warm_starting=True, check_termination=cfg.check_termination,
         )
 
     def _nominal(self) -> Linearization:
@@ -493,7 +499,9 @@ class MPCSafetyFilter:
         along = np.clip(np.einsum("ri,ri->r", centres, reference)
                         / np.maximum(np.einsum("ri,ri->r", reference, reference), 1e-12), 0.0, 1.0)
         anchors = along[:, None] * reference
-        crossing = active & (np.linalg.norm(anchors - centres, axis=1) < radii)
+        # (tested against the certified radius, without the backoff: a plan that just clears it keeps
+        # its direction, so the SQP does not flip between the two anchors)
+        crossing = active & (np.linalg.norm(anchors - centres, axis=1) < radii - cfg.backoff - cfg.clearance_tolerance)
         anchors[crossing] = 0.0
         # an anchor on a centre has no normal: step off it toward the start (or backwards)
         bad = active & (np.linalg.norm(anchors - centres, axis=1) < 1e-6)
@@ -557,7 +565,7 @@ class MPCSafetyFilter:
                                     and np.all(np.isfinite(opp.covariance))):
             return None, {"reason": "opponent belief is not finite", "iterations": 0}
         steps, centres, radii = keepout_targets(obstacles, cfg)
-        u_bar = None
+        u_bar = before = None
         best: CertifiedPlan | None = None
         best_cost = np.inf
         info: dict = {"iterations": 0, "solve_time": 0.0}
@@ -584,7 +592,9 @@ class MPCSafetyFilter:
                 info["reason"] = f"rollout violates a keep-out radius by {-worst:.4f} m"
             if np.max(np.abs(u - lin.u_bar)) <= cfg.sqp_tolerance:
                 break  # converged: the linearisation point reproduces itself
-            u_bar = u
+            if before is not None and np.max(np.abs(u - before)) <= cfg.sqp_tolerance:
+                break  # a 2-cycle (the anchors switch back and forth): the best of the two is kept
+            before, u_bar = lin.u_bar, u
         if best is not None:
             info.pop("reason", None)
         return best, info
