@@ -1,4 +1,4 @@
-"""The ``comatrack`` command line: ``bench``, ``episodes generate`` and ``video``."""
+"""The ``comatrack`` command line: ``bench``, ``episodes generate``, ``video`` and ``report``."""
 
 from __future__ import annotations
 
@@ -59,6 +59,19 @@ def _video(args: argparse.Namespace) -> int:
     return 0
 
 
+def _report(args: argparse.Namespace) -> int:
+    from comatrack.sim.bench import summary_table
+
+    summaries = []
+    for folder in args.runs:
+        path = Path(folder) / "summary.json"
+        if not path.exists():
+            raise FileNotFoundError(f"{path} does not exist: run comatrack bench --out {folder} first")
+        summaries.append(json.loads(path.read_text()))
+    print(summary_table(summaries), end="")
+    return 0
+
+
 def _episode_source(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--suite", required=True, help=SUITE_HELP)
     parser.add_argument("--split", default="test", choices=["train", "val", "test"])
@@ -98,6 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
     video.add_argument("--out", default="episode.mp4")
     video.add_argument("--max-steps", type=int, default=None, help="stop the episode after this many steps")
     video.set_defaults(run=_video)
+    report = sub.add_parser("report", help="one Markdown table from the summary.json of bench runs")
+    report.add_argument("runs", nargs="+", help="bench output folders")
+    report.set_defaults(run=_report)
     return parser
 
 

@@ -34,6 +34,8 @@ def test_bench_writes_outputs_and_resumes(tmp_path, episodes_file, capsys):
     assert summary["episodes"] == 2 and {"SR", "TR", "CR", "SR_ci"} <= set(summary)
     assert "| stt | val | expert | 2 |" in (out / "summary.md").read_text()
     assert "SR " in capsys.readouterr().out
+    assert main(["report", str(out)]) == 0
+    assert "| stt | val | expert | 2 |" in capsys.readouterr().out
 
 
 def test_bench_rejects_unknown_policy(tmp_path, capsys):

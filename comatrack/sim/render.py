@@ -52,7 +52,8 @@ def top_down(sim: TrackingSim) -> np.ndarray:
 
 
 def render_frame(sim: TrackingSim, robot: str = TRACKER) -> np.ndarray:
-    """The top-down map with a 2x2 grid of the robot's four views (front, left / rear, right) beside it."""
+    """The top-down map with a 2x2 grid of the robot's four views (front, left / rear, right) beside it;
+    (H, W, 3) uint8 with even H and W."""
     images, _ = sim.render_views(robot)
     grid = np.vstack([np.hstack([images[VIEWS[0]], images[VIEWS[1]]]), np.hstack([images[VIEWS[2]], images[VIEWS[3]]])])
     topdown = top_down(sim)
@@ -61,4 +62,6 @@ def render_frame(sim: TrackingSim, robot: str = TRACKER) -> np.ndarray:
     for view, (u, v) in zip(VIEWS, [(0, 0), (1, 0), (0, 1), (1, 1)]):
         origin = (int(u * grid.shape[1] / 2) + 4, int(v * grid.shape[0] / 2) + 14)
         cv2.putText(grid, view, origin, cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
-    return np.hstack([topdown, grid])
+    frame = np.hstack([topdown, grid])
+    # even sides, so the frame encodes as yuv420p video without resizing
+    return np.pad(frame, ((0, frame.shape[0] % 2), (0, frame.shape[1] % 2), (0, 0)))

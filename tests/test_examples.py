@@ -1,0 +1,19 @@
+"""Each example's run() on a tiny budget."""
+
+import importlib.util
+from pathlib import Path
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def load(name: str):
+    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_quickstart(tmp_path):
+    outcome = load("01_quickstart").run(suite="stt", split="val", episode=0, video=str(tmp_path / "q.mp4"),
+                                        max_steps=10)
+    assert outcome["steps"] <= 10 and (tmp_path / "q.mp4").exists()
