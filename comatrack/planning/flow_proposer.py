@@ -10,7 +10,7 @@ import torch
 
 from comatrack.contract import ProposerInput
 from comatrack.planning import _checks
-from comatrack.planning.condition import ConditionConfig, check_inputs, condition_dim, encode_condition
+from comatrack.planning.condition import ConditionConfig, condition_dim, encode_condition
 from comatrack.planning.flow_model import FlowWaypointModel, load_checkpoint
 from comatrack.planning.kinematics import hold_waypoints
 from comatrack.registry import register
@@ -79,35 +79,40 @@ class FlowProposer:
         """Conditions (B, D) of a batch of inputs (raises ``ValueError`` on bad input)."""
         return torch.as_tensor(np.stack([encode_condition(i, self.condition) for i in inputs]))
 
-    def _usable(self, inputs: ProposerInput) -> str | None:
+    def _encode_one(self, inputs: ProposerInput) -> tuple[np.ndarray | None, str | None]:
+        """``(condition, None)``, or ``(None, why)`` for inputs a sample must not be drawn from."""
         if not inputs.window:
-            return "no target belief in the window"
-        return check_inputs(inputs, self.condition)
+            return None, "no target belief in the window"
+        try:
+            return encode_condition(inputs, self.condition), None
+        except (ValueError, TypeError) as error:
+            return None, str(error)
 
     def propose(self, inputs: ProposerInput) -> np.ndarray:
         """Waypoints (H, 3) in the robot frame."""
         return self.propose_batch([inputs])[0]
 
     def propose_batch(self, inputs: Sequence[ProposerInput]) -> np.ndarray:
-        """Waypoints (B, H, 3); unusable inputs get the stand-still plan."""
+        """Waypoints (B, H, 3); unusable inputs get the stand-still plan (and set ``last_error``)."""
         H = self.model.config.horizon
         out = np.repeat(hold_waypoints(H)[None], len(inputs), axis=0)
-        errors = [self._usable(i) for i in inputs]
-        good = [i for i, e in zip(inputs, errors) if e is None]
-        self.last_error = next((e for e in errors if e is not None), None)
+        encoded = [self._encode_one(i) for i in inputs]
+        good = [k for k, (vec, _) in enumerate(encoded) if vec is not None]
+        self.last_error = next((why for _, why in encoded if why is not None), None)
         if good:
-            samples = self.model.sample(self.encode(good), self.config.n_steps, self._generator)[:, 0]
-            out[[k for k, e in enumerate(errors) if e is None]] = samples.numpy().astype(float)
+            conditions = torch.as_tensor(np.stack([encoded[k][0] for k in good]))
+            samples = self.model.sample(conditions, self.config.n_steps, self._generator)[:, 0]
+            out[good] = samples.numpy().astype(float)
         return out
 
     def propose_stochastic(self, inputs: Sequence[ProposerInput], noise_std: float) -> StochasticProposal:
         """Noisy Euler chains with their log-probabilities (see :mod:`~comatrack.planning.flow_matching`);
         raises ``ValueError`` on unusable inputs (training code must not sample from garbage)."""
-        for inp in inputs:
-            error = self._usable(inp)
-            if error:
-                raise ValueError(error)
-        conditions = self.encode(inputs)
+        encoded = [self._encode_one(i) for i in inputs]
+        for _, why in encoded:
+            if why is not None:
+                raise ValueError(why)
+        conditions = torch.as_tensor(np.stack([vec for vec, _ in encoded]))
         waypoints, chain, log_prob = self.model.sample_stochastic(conditions, self.config.n_steps, noise_std,
                                                                   self._generator)
         return StochasticProposal(waypoints.numpy().astype(float), chain, log_prob, conditions, float(noise_std))
