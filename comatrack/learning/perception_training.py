@@ -79,8 +79,11 @@ def load_frames(args: TrainArgs) -> list:
 
     frames = collect("dt", "train", range(args.episodes), every=args.every, steps=args.steps, seed=args.seed)
     if args.duel_episodes:
-        frames += collect("duel-random", "train", range(args.duel_episodes), every=args.every, steps=args.steps,
-                          seed=args.seed)
+        duel = collect("duel-random", "train", range(args.duel_episodes), every=args.every, steps=args.steps,
+                       seed=args.seed)
+        for frame in duel:  # keep identities (episode, seg id) distinct from the DT episodes'
+            frame.episode += 10_000
+        frames += duel
     if args.cache:
         with open(args.cache, "wb") as handle:
             pickle.dump(frames, handle)

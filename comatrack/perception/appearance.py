@@ -7,6 +7,7 @@ A person box is split by fixed fractions of its height into an upper-body (torso
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import lru_cache
 from typing import Any, Sequence
 
 import cv2
@@ -16,7 +17,7 @@ from comatrack.contract import Detection, Observation
 from comatrack.registry import register
 
 from .common import PerceptionInputError, l2_normalise, make_config, require
-from .language import COLOUR_RGB, SKIN_RGB
+from .language import COLOUR_RGB, SKIN_TONES
 
 REGIONS: dict[str, tuple[float, float, float, float]] = {
     "head": (0.0, 0.12, 0.3, 0.7),
@@ -103,13 +104,41 @@ class ColourNamer:
         return p.mean(axis=0).astype(np.float32)
 
 
-def skin_fraction(pixels: np.ndarray, tolerance: float = 14.0) -> float:
-    """Fraction of RGB pixels (N, 3) within ``tolerance`` (Lab, lightness weighted 0.3) of skin."""
+def chromaticity(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(r, g)`` chromaticity (..., 2) = (R, G) / (R + G + B) and brightness sum (...,) of RGB (..., 3).
+
+    Chromaticity does not change when a surface is shaded (all channels scaled), which is what the
+    renderer's lighting does to skin and clothing.
+    """
+    rgb = np.asarray(rgb, dtype=np.float32)
+    total = rgb.sum(-1)
+    return rgb[..., :2] / np.maximum(total, 1.0)[..., None], total
+
+
+@lru_cache(maxsize=8)
+def skin_lut(tolerance: float = 0.022, min_sum: float = 90.0,
+             tones: tuple[tuple[int, int, int], ...] = SKIN_TONES) -> np.ndarray:
+    """Boolean (32, 32, 32) table: is the RGB cell ``(r >> 3, g >> 3, b >> 3)`` skin-coloured, i.e. within
+    ``tolerance`` of a skin tone's chromaticity and brighter than ``min_sum`` (R + G + B)."""
+    levels = np.arange(32, dtype=np.float32) * 8 + 4
+    grid = np.stack(np.meshgrid(levels, levels, levels, indexing="ij"), axis=-1)
+    chroma, total = chromaticity(grid)
+    ref, _ = chromaticity(np.array(tones))
+    d = np.min(np.linalg.norm(chroma[..., None, :] - ref, axis=-1), axis=-1)
+    return (d < tolerance) & (total >= min_sum)
+
+
+def skin_image(image: np.ndarray, tolerance: float = 0.022) -> np.ndarray:
+    """Boolean (H, W) skin mask of an RGB uint8 image via :func:`skin_lut`."""
+    q = np.asarray(image) >> 3
+    return skin_lut(float(tolerance))[q[..., 0], q[..., 1], q[..., 2]]
+
+
+def skin_fraction(pixels: np.ndarray, tolerance: float = 0.022) -> float:
+    """Fraction of RGB pixels (N, 3) that are skin-coloured (see :func:`skin_lut`)."""
     if len(pixels) == 0:
         return 0.0
-    weights = np.array([0.3, 1.0, 1.0], dtype=np.float32)
-    d = np.linalg.norm((_lab(pixels) - _lab(np.array([SKIN_RGB]))) * weights, axis=1)
-    return float(np.mean(d < tolerance))
+    return float(np.mean(skin_image(np.asarray(pixels, dtype=np.uint8).reshape(-1, 1, 3), tolerance)))
 
 
 @dataclass(frozen=True)

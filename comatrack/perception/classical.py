@@ -14,14 +14,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 
 from comatrack.contract import VIEWS, Detection, Observation
 from comatrack.registry import register
 
-from .appearance import _lab, skin_fraction
+from .appearance import skin_image
 from .common import check_cameras, check_images, clean_lidar, make_config, require
-from .projection import NOMINAL_HEIGHT, cylinder_box, fuse_views
+from .projection import LidarRefiner, box_bearings, fuse_views, ray_plane_point
 
 
 @dataclass(frozen=True)
@@ -37,8 +38,11 @@ class LidarCluster:
 
 
 def cluster_scan(ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray, jump: float = 0.3,
-                 min_separation: float = 0.2, known: np.ndarray | None = None) -> list[tuple[LidarCluster, bool]]:
-    """Clusters of a scan and whether each stands in front of at least one neighbour by ``min_separation``.
+                 min_separation: float = 0.2, known: np.ndarray | None = None,
+                 both_sides: bool = False) -> list[tuple[LidarCluster, bool]]:
+    """Clusters of a scan and whether each stands in front of its neighbours by ``min_separation``: of at
+    least one (default) or, with ``both_sides``, of both, where a neighbour much nearer (an occluder,
+    ``3 * min_separation``) also counts, since the body is then only half visible.
 
     ``valid`` marks rays that hit something; ``known`` (default: all finite rays) marks rays whose reading
     can be trusted at all: a known ray that is not valid read "no return" (far away), an unknown one (NaN)
@@ -74,33 +78,102 @@ def cluster_scan(ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray, jump
     for members in clusters:
         before, after = (members[0] - 1) % n, (members[-1] + 1) % n
         mean_range = float(np.mean(r[members]))
-        in_front = any((not ok[j]) or r[j] > mean_range + min_separation for j in (before, after))
+        behind = [(not ok[j]) or r[j] > mean_range + min_separation for j in (before, after)]
+        if both_sides:
+            occluder = [ok[j] and r[j] < mean_range - 3 * min_separation for j in (before, after)]
+            in_front = all(b or o for b, o in zip(behind, occluder)) and any(behind)
+        else:
+            in_front = any(behind)
         out.append((LidarCluster(pts[members], keep[np.array(members)]), in_front))
     return out
+
+
+class _ViewCues:
+    """One view's precomputed cues: integral images of a skin mask and of Lab colour, and a fast
+    projection of robot-frame cylinders to clipped pixel boxes."""
+
+    def __init__(self, image: np.ndarray, camera, skin_tolerance: float) -> None:
+        lab = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2LAB)
+        self.skin_mask = skin_image(image, skin_tolerance).astype(np.uint8)
+        self.skin = cv2.integral(self.skin_mask)
+        self.lab = cv2.integral(lab.astype(np.float32))
+        self.camera = camera
+        inverse = np.linalg.inv(camera.extrinsics)
+        self._p = camera.intrinsics @ inverse[:3]  # (3, 4) robot -> homogeneous pixels
+        self.position = camera.position[:2]
+        self.width, self.height = camera.width, camera.height
+
+    def box(self, xy: np.ndarray, radius: float, z0: float, z1: float, lateral: float = 0.0) -> np.ndarray | None:
+        """Clipped pixel box of a cylinder at ``xy`` (moved ``lateral`` m sideways as seen from the camera)."""
+        d = xy - self.position
+        dist = float(np.hypot(*d))
+        if dist < 1e-6:
+            return None
+        n = np.array([-d[1], d[0]]) / dist
+        c = xy + lateral * n
+        pts = np.array([[*(c + radius * n), z0, 1], [*(c - radius * n), z0, 1],
+                        [*(c + radius * n), z1, 1], [*(c - radius * n), z1, 1]])
+        h = pts @ self._p.T
+        if np.any(h[:, 2] < 0.1):
+            return None
+        uv = h[:, :2] / h[:, 2:]
+        x0, y0 = np.clip(uv.min(axis=0), 0, [self.width, self.height])
+        x1, y1 = np.clip(uv.max(axis=0), 0, [self.width, self.height])
+        if x1 - x0 < 1.0 or y1 - y0 < 1.0:
+            return None
+        return np.array([x0, y0, x1, y1])
+
+    def _sum(self, ii: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, int]:
+        x0, y0 = int(np.floor(box[0])), int(np.floor(box[1]))
+        x1, y1 = max(int(np.ceil(box[2])), x0 + 1), max(int(np.ceil(box[3])), y0 + 1)
+        x1, y1 = min(x1, self.width), min(y1, self.height)
+        total = ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]
+        return total, (x1 - x0) * (y1 - y0)
+
+    def skin_fraction(self, box: np.ndarray | None) -> float:
+        if box is None:
+            return 0.0
+        total, n = self._sum(self.skin, box)
+        return float(total) / max(n, 1)
+
+    def mean_lab(self, box: np.ndarray | None) -> np.ndarray | None:
+        if box is None:
+            return None
+        total, n = self._sum(self.lab, box)
+        return np.asarray(total, dtype=float) / max(n, 1)
 
 
 @dataclass(frozen=True)
 class ClassicalDetectorConfig:
     """``jump`` (m): range step that splits the scan; ``min_separation`` (m): how far a body stands in front
-    of its background; ``max_width`` (m): widest cluster kept; ``body_radius`` (m): person radius used to
-    place and draw the body; ``person_height`` (m): nominal height of the projected box; ``skin_threshold``:
-    fraction of skin pixels in the head window that makes a person; ``robot_height`` (m) and
-    ``robot_contrast`` (Lab units): the robot test; ``robots``: report robots; ``max_range`` (m)."""
+    of its background; ``max_width`` (m): widest cluster kept; ``body_radius`` (m): lidar surface to body
+    centre; ``box_radius`` (m): half-width of the drawn person box; ``person_height`` (m): height of the
+    drawn person box; ``skin_threshold``: head-window skin fraction above the background's that makes a
+    person; ``skin_tolerance``: chromaticity distance to a skin tone; ``robot_height`` (m) and ``robot_contrast`` (Lab units): the
+    robot test; ``robots``: report robots; ``max_range`` (m) of lidar candidates; ``image_candidates``: also
+    look for people the lidar misses (too far, hidden behind something low) from skin-coloured head blobs,
+    placed where the blob's ray meets the plane ``z = head_height`` (m); ``max_head_px``: largest blob."""
 
     jump: float = 0.3
-    min_separation: float = 0.2
-    max_width: float = 0.9
-    body_radius: float = 0.22
-    person_height: float = NOMINAL_HEIGHT
-    skin_threshold: float = 0.12
-    robot_height: float = 0.45
+    min_separation: float = 0.3
+    max_width: float = 0.8
+    body_radius: float = 0.18
+    box_radius: float = 0.21
+    person_height: float = 1.62
+    skin_threshold: float = 0.06
+    skin_tolerance: float = 0.022
+    robot_height: float = 0.47
     robot_contrast: float = 25.0
     robots: bool = True
     max_range: float = 12.0
+    image_candidates: bool = False
+    head_height: float = 1.5
+    max_head_px: int = 14
 
     def __post_init__(self) -> None:
-        for name in ("jump", "min_separation", "max_width", "body_radius", "person_height", "robot_height",
-                     "max_range"):
+        require(self.max_head_px >= 2, "max_head_px", "must be >= 2")
+        for name in ("jump", "min_separation", "max_width", "body_radius", "box_radius", "person_height",
+                     "robot_height", "max_range", "skin_tolerance", "head_height"):
             require(getattr(self, name) > 0, name, "must be > 0")
         require(0.0 < self.skin_threshold <= 1.0, "skin_threshold", "must be in (0, 1]")
         require(self.robot_contrast >= 0, "robot_contrast", "must be >= 0")
@@ -121,73 +194,113 @@ class ClassicalDetector:
         c = self.config
         ranges, angles, valid = clean_lidar(observation)
         valid = valid & (ranges <= c.max_range)
+        known = np.isfinite(ranges) & np.isfinite(angles)
+        candidates = [cl for cl, in_front in cluster_scan(ranges, angles, valid, c.jump, c.min_separation, known,
+                                                          both_sides=True)
+                      if in_front and cl.width <= c.max_width]
+        if not candidates and not c.image_candidates:
+            return []
+        cues = {view: _ViewCues(np.asarray(observation.images[view]), observation.cameras[view], c.skin_tolerance)
+                for view in VIEWS}
         detections: list[Detection] = []
-        for cand, (cluster, in_front) in enumerate(cluster_scan(ranges, angles, valid, c.jump, c.min_separation)):
-            if not in_front or cluster.width > c.max_width:
-                continue
+        for cand, cluster in enumerate(candidates):
             centre = cluster.points.mean(axis=0)
             distance = float(np.linalg.norm(centre))
-            centre = centre * (distance + c.body_radius * 0.8) / max(distance, 1e-6)
-            parts = self._verify(observation, centre)
-            detections.extend(Detection(view=view, box=box, score=score, label=label, floor_xy=centre.copy(),
-                                        floor_cov=np.eye(2) * 0.01, extra={"candidate": cand, "cue": cue})
-                              for view, box, score, label, cue in parts)
-        return _fuse_candidates(detections)
+            centre = centre * (distance + c.body_radius) / max(distance, 1e-6)
+            for view, box, score, label, cue in self._verify(cues, centre):
+                detections.append(Detection(view=view, box=box, score=score, label=label, floor_xy=centre.copy(),
+                                            floor_cov=np.eye(2) * 0.01, extra={"candidate": cand, "cue": cue}))
+        fused = _fuse_candidates(detections)
+        if c.image_candidates:
+            lidar = (ranges, angles, valid)
+            fused = fuse_views(fused + self._head_candidates(cues, fused, lidar, len(candidates)), 0.8)
+        return fused
 
-    def _verify(self, observation: Observation, centre: np.ndarray) -> list[tuple[str, np.ndarray, float, str, float]]:
+    def _head_candidates(self, cues: dict[str, _ViewCues], found: list[Detection], lidar, first_id: int) -> list[Detection]:
+        """People from skin blobs that no lidar candidate explains (one detection per blob)."""
         c = self.config
+        h = c.person_height
+        refiner = LidarRefiner(body_radius=c.body_radius)
+        boxes = [(view, b) for d in found if d.label == "person" for view, b in d.extra["parts"]]
+        out: list[Detection] = []
+        for view, cue in cues.items():
+            n, _, stats, centroids = cv2.connectedComponentsWithStats(cue.skin_mask, connectivity=8)
+            for k in range(1, n):
+                x, y, w, hh, area = stats[k]
+                if area < 2 or w > c.max_head_px or hh > c.max_head_px or y + hh >= cue.height - 1:
+                    continue
+                u, v = centroids[k]
+                if any(bv == view and b[0] <= u <= b[2] and b[1] <= v <= b[3] for bv, b in boxes):
+                    continue
+                point = ray_plane_point(cue.camera, np.array([[u, v]]), c.head_height)[0]
+                if not np.all(np.isfinite(point)):
+                    continue
+                xy = point[:2]
+                box = cue.box(xy, c.box_radius, 0.0, h)
+                if box is None or box[3] - box[1] < 4:
+                    continue
+                head = cue.box(xy, 0.12, 0.78 * h, 1.08 * h)
+                sides = max(cue.skin_fraction(cue.box(xy, 0.12, 0.78 * h, 1.08 * h, side)) for side in (-0.45, 0.45))
+                torso = cue.skin_fraction(cue.box(xy, 0.15, 0.5 * h, 0.72 * h))
+                skin = cue.skin_fraction(head) - max(sides, torso)
+                if skin < c.skin_threshold:
+                    continue
+                cov = np.eye(2) * (0.1 * float(np.linalg.norm(xy))) ** 2
+                xy, cov, refined = refiner.refine(xy, cov, box_bearings(cue.camera, box), *lidar)
+                if refined:
+                    box = cue.box(xy, c.box_radius, 0.0, h)
+                    if box is None:
+                        continue
+                boxes.append((view, box))
+                out.append(Detection(view=view, box=box, score=float(0.3 + 0.4 * min(1.0, skin / 0.3)), label="person",
+                                     floor_xy=xy, floor_cov=cov,
+                                     extra={"candidate": first_id + len(out), "cue": skin, "source": "head",
+                                            "parts": ((view, box),)}))
+        return out
+
+    def _verify(self, cues: dict[str, _ViewCues], centre: np.ndarray) -> list[tuple[str, np.ndarray, float, str, float]]:
+        c = self.config
+        h = c.person_height
         views = []
-        for view in VIEWS:
-            camera = observation.cameras[view]
-            box = cylinder_box(camera, centre, c.body_radius, 0.0, c.person_height)
+        for view, cue in cues.items():
+            box = cue.box(centre, c.box_radius, 0.0, h)
             if box is None:
                 continue
-            image = np.asarray(observation.images[view])
-            head = cylinder_box(camera, centre, 0.6 * c.body_radius, 0.76 * c.person_height, 1.1 * c.person_height)
-            above = cylinder_box(camera, centre, c.body_radius, 1.2 * c.person_height, 1.4 * c.person_height)
-            head_visible = head is not None and head[1] > 0.5
-            skin = skin_fraction(_crop(image, head)) if head is not None else 0.0
-            if above is not None:  # skin-like background (a beige wall) does not count
-                skin -= skin_fraction(_crop(image, above))
-            views.append((view, box, skin, image, camera, head_visible, self._robot_contrast(image, camera, centre)))
+            head = cue.box(centre, 0.12, 0.78 * h, 1.08 * h)
+            if head is not None and (head[2] - head[0] < 2.0 or head[3] < 3.0):
+                head = None  # head above the image (very close) or on the seam between two views
+            background = max(cue.skin_fraction(cue.box(centre, 0.12, 0.78 * h, 1.08 * h, side))
+                             for side in (-0.45, 0.45))
+            above = cue.box(centre, 0.12, 1.2 * h, 1.35 * h)
+            if above is not None:
+                background = max(background, cue.skin_fraction(above))
+            skin = cue.skin_fraction(head) - background if head is not None else -1.0
+            views.append((view, box, skin, cue, head is not None))
         if not views:
             return []
         skin = max(v[2] for v in views)
-        head_seen = any(v[5] for v in views)
-        contrast = max((v[6] for v in views if v[6] is not None), default=None)
-        if skin >= c.skin_threshold or (not head_seen and contrast is not None and contrast < c.robot_contrast):
-            # skin in the head window, or (head above the image) a body that continues above robot height
-            return [(v[0], v[1], float(0.5 + 0.5 * min(1.0, max(v[2], 0.0) / 0.4)), "person", v[2]) for v in views]
+        if skin >= c.skin_threshold:
+            return [(v[0], v[1], float(0.5 + 0.5 * min(1.0, max(v[2], 0.0) / 0.3)), "person", v[2]) for v in views]
+        contrasts = [(v[0], cue_box, contrast) for v in views
+                     for cue_box, contrast in [self._robot_contrast(v[3], centre)] if contrast is not None]
+        if not any(v[4] for v in views) and contrasts and max(k for _, _, k in contrasts) < c.robot_contrast:
+            # head unverifiable (above the image, or on a seam): a body that continues above robot height
+            return [(v[0], v[1], 0.5, "person", 0.0) for v in views]
         if not c.robots:
             return []
-        out = []
-        for view, _, _, image, camera, _, contrast in views:
-            body = cylinder_box(camera, centre, c.body_radius, 0.05, c.robot_height)
-            if contrast is not None and contrast >= c.robot_contrast:
-                out.append((view, body, float(min(1.0, contrast / (2 * c.robot_contrast))), "robot", contrast))
-        return out
+        return [(view, body, float(min(1.0, k / (2 * c.robot_contrast))), "robot", k)
+                for view, body, k in contrasts if k >= c.robot_contrast]
 
-    def _robot_contrast(self, image: np.ndarray, camera, centre: np.ndarray) -> float | None:
-        """Lab distance between the mean colour of a robot-height body and of the band just above it."""
+    def _robot_contrast(self, cue: _ViewCues, centre: np.ndarray) -> tuple[np.ndarray | None, float | None]:
+        """Robot-sized box and the Lab distance between its mean colour and the band just above it."""
         c = self.config
-        body = cylinder_box(camera, centre, c.body_radius, 0.05, c.robot_height)
-        above = cylinder_box(camera, centre, c.body_radius, c.robot_height + 0.08, c.robot_height + 0.28)
-        if body is None or above is None:
-            return None
-        inside, over = _crop(image, body), _crop(image, above)
-        if len(inside) == 0 or len(over) == 0:
-            return None
-        return float(np.linalg.norm(_lab(inside).mean(axis=0) - _lab(over).mean(axis=0)))
-
-
-def _crop(image: np.ndarray, box: np.ndarray | None) -> np.ndarray:
-    """RGB pixels (N, 3) inside a box (rounded outwards, at least one pixel)."""
-    if box is None:
-        return np.zeros((0, 3), dtype=np.uint8)
-    h, w = image.shape[:2]
-    x0, y0 = int(np.clip(np.floor(box[0]), 0, w - 1)), int(np.clip(np.floor(box[1]), 0, h - 1))
-    x1, y1 = int(np.clip(np.ceil(box[2]), x0 + 1, w)), int(np.clip(np.ceil(box[3]), y0 + 1, h))
-    return image[y0:y1, x0:x1].reshape(-1, 3)
+        body = cue.box(centre, 0.3, 0.0, c.robot_height)
+        radius = 0.1 if cue.box(centre, 0.1, 0.1, c.robot_height) is not None else c.box_radius  # seam: edges
+        inside = cue.mean_lab(cue.box(centre, radius, 0.1, c.robot_height - 0.05))  # central columns
+        over = cue.mean_lab(cue.box(centre, radius, c.robot_height + 0.1, c.robot_height + 0.35))
+        if inside is None or over is None:
+            return body, None
+        return body, float(np.linalg.norm(inside - over))
 
 
 def _fuse_candidates(detections: list[Detection]) -> list[Detection]:

@@ -6,22 +6,24 @@ import re
 from dataclasses import dataclass
 
 COLOUR_RGB: dict[str, tuple[int, int, int]] = {
-    "red": (200, 30, 30),
-    "blue": (30, 60, 200),
-    "green": (30, 150, 50),
-    "yellow": (230, 210, 40),
-    "white": (235, 235, 235),
-    "black": (25, 25, 25),
-    "orange": (240, 130, 20),
-    "purple": (130, 40, 160),
+    "red": (217, 26, 26),
+    "blue": (31, 64, 217),
+    "green": (26, 153, 38),
+    "yellow": (242, 217, 26),
+    "white": (242, 242, 242),
+    "black": (15, 15, 15),
+    "orange": (242, 128, 13),
+    "purple": (128, 38, 166),
     "grey": (128, 128, 128),
-    "pink": (240, 140, 180),
-    "brown": (120, 70, 30),
+    "pink": (242, 140, 179),
+    "brown": (115, 71, 31),
 }
-"""Colour words and the nominal RGB the synthetic renderer paints them with (a default palette)."""
+"""Colour words and the nominal RGB of clothing paint in that colour (the default naming palette)."""
 
 COLOURS: tuple[str, ...] = tuple(COLOUR_RGB)
-SKIN_RGB: tuple[int, int, int] = (224, 172, 140)
+SKIN_TONES: tuple[tuple[int, int, int], ...] = ((245, 204, 176), (222, 171, 133), (173, 122, 87), (115, 79, 56))
+"""Nominal skin tones (RGB), light to dark."""
+SKIN_RGB: tuple[int, int, int] = SKIN_TONES[1]
 
 UPPER_WORDS: frozenset[str] = frozenset({"shirt", "top", "tshirt", "jacket", "sweater", "hoodie", "coat", "blouse", "jumper"})
 LOWER_WORDS: frozenset[str] = frozenset({"trousers", "pants", "jeans", "shorts", "skirt", "slacks", "leggings"})

@@ -68,8 +68,8 @@ class CropEncoder(nn.Module):
 
 
 class TextEncoder(nn.Module):
-    """Token ids -> L2-normalised embedding: word vectors, a local convolution, a BiGRU and two-head
-    attention pooling (padding masked)."""
+    """Token ids -> L2-normalised embedding: word vectors, a local convolution, a BiGRU (packed, so
+    padding never reaches it) and two-head attention pooling (padding masked)."""
 
     def __init__(self, vocab_size: int, dim: int = 32, hidden: int = 32, heads: int = 2) -> None:
         super().__init__()
@@ -81,9 +81,12 @@ class TextEncoder(nn.Module):
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         mask = tokens != PAD
+        lengths = mask.sum(1).clamp(min=1)
         x = self.embed(tokens)
         x = x + F.relu(self.local(x.transpose(1, 2))).transpose(1, 2)
-        h, _ = self.rnn(x)
+        packed = nn.utils.rnn.pack_padded_sequence(x, lengths.cpu(), batch_first=True, enforce_sorted=False)
+        h, _ = self.rnn(packed)
+        h, _ = nn.utils.rnn.pad_packed_sequence(h, batch_first=True, total_length=tokens.shape[1])
         scores = self.attend(h).masked_fill(~mask[..., None], -1e9)
         weights = torch.softmax(scores, dim=1)  # (N, T, heads)
         pooled = torch.einsum("nth,ntd->nhd", weights, h).flatten(1)

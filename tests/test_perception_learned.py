@@ -1,0 +1,167 @@
+"""Learned perception stages: checkpoint, CNN detector, crop embedder, text grounder, training smoke test."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from comatrack import registry
+from comatrack.contract import Detector, Embedder, Grounder
+from comatrack.perception import CNNDetector, CNNEmbedder, OracleDetector, PerceptionInputError, TextGrounder
+from comatrack.perception.common import box_iou
+from comatrack.perception.learned import DEFAULT_CHECKPOINT
+from comatrack.perception.networks import TextEncoder, Vocabulary
+from comatrack.perception.synthetic import SyntheticScene, render
+
+pytestmark = pytest.mark.skipif(not DEFAULT_CHECKPOINT.exists(), reason="no trained perception checkpoint")
+
+
+@pytest.fixture(scope="module")
+def frames():
+    """A few labelled DT val frames from the simulator (skipped when the simulator is unavailable)."""
+    data = pytest.importorskip("comatrack.learning.perception_data")
+    try:
+        return data.collect("dt", "val", [0, 1, 3], every=10, steps=20)
+    except ImportError as error:  # pragma: no cover - sim missing
+        pytest.skip(f"simulator unavailable: {error}")
+
+
+def test_checkpoint_is_small_and_loads_weights_only() -> None:
+    assert DEFAULT_CHECKPOINT.stat().st_size < 3e6
+    state = torch.load(DEFAULT_CHECKPOINT, map_location="cpu", weights_only=True)
+    assert {"detector", "crop", "text", "vocab", "config"} <= set(state)
+
+
+def test_registry_builds_learned_stages() -> None:
+    assert isinstance(registry.build("detector", "cnn"), Detector)
+    assert isinstance(registry.build("embedder", "cnn"), Embedder)
+    assert isinstance(registry.build("grounder", "text"), Grounder)
+    with pytest.raises(ValueError, match="threshold"):
+        registry.build("detector", "cnn", threshold=1.5)
+
+
+def test_missing_checkpoint_raises_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="perception_training"):
+        CNNDetector(checkpoint=str(tmp_path / "none.pt"))
+
+
+def test_cnn_detector_finds_the_target_in_front_and_nothing_in_an_empty_room(frames) -> None:
+    first = frames[0]
+    obs = first.observation
+    dets = CNNDetector().detect(obs)
+    truth = [d for d in OracleDetector().detect(obs) if d.extra["seg_id"] == first.target][0]
+    best = max(box_iou(p[1], truth.box)[0, 0] for d in dets for p in d.extra["parts"] if p[0] == truth.view)
+    assert best >= 0.5
+    person = next(d for d in dets if any(box_iou(p[1], truth.box)[0, 0] >= 0.5 for p in d.extra["parts"]))
+    assert np.linalg.norm(person.floor_xy - first.people[first.target]["xy"]) < 0.5
+    empty = render(SyntheticScene())
+    assert CNNDetector().detect(empty) == []
+
+
+def test_cnn_detector_recall_and_precision_on_sim_frames(frames) -> None:
+    tp = fp = fn = 0
+    for frame in frames:
+        obs = frame.observation
+        preds = CNNDetector().detect(obs)
+        for view in obs.images:
+            truth = [d.box for d in OracleDetector(fuse=False, robots=False).detect(obs)
+                     if d.view == view and d.box[3] - d.box[1] >= 12]
+            boxes = [p[1] for d in preds if d.label == "person" for p in d.extra["parts"] if p[0] == view]
+            iou = box_iou(np.array(boxes).reshape(-1, 4), np.array(truth).reshape(-1, 4))
+            hit = iou.max(axis=0) >= 0.5 if len(boxes) else np.zeros(len(truth), bool)
+            tp += int(hit.sum())
+            fn += int((~hit).sum())
+            fp += int(np.sum(iou.max(axis=1, initial=0) < 0.1)) if len(truth) else len(boxes)
+    assert tp / (tp + fn) >= 0.8
+    assert tp / max(tp + fp, 1) >= 0.7
+
+
+def test_cnn_embedding_same_person_later_is_closer_than_others(frames) -> None:
+    embedder = CNNEmbedder()
+    by_episode: dict[int, list] = {}
+    for frame in frames:
+        by_episode.setdefault(frame.episode, []).append(frame)
+    hits = total = 0
+    for episode in by_episode.values():
+        a, b = episode[0], episode[-1]
+        ga = embedder.embed(a.observation, [d for d in OracleDetector(robots=False).detect(a.observation)
+                                            if d.box[3] - d.box[1] >= 10])
+        qb = embedder.embed(b.observation, [d for d in OracleDetector(robots=False).detect(b.observation)
+                                            if d.box[3] - d.box[1] >= 10])
+        ids = [d.extra["seg_id"] for d in ga]
+        for q in qb:
+            if q.extra["seg_id"] in ids and len(ga) >= 2:
+                sims = np.stack([g.embedding for g in ga]) @ q.embedding
+                hits += ids[int(np.argmax(sims))] == q.extra["seg_id"]
+                total += 1
+    assert total >= 3 and hits / total >= 0.75
+    assert all(abs(np.linalg.norm(d.embedding) - 1.0) < 1e-4 for d in qb)
+
+
+def test_text_grounder_picks_the_described_person(frames) -> None:
+    grounder = TextGrounder()
+    hits = total = 0
+    for frame in frames:
+        obs = frame.observation
+        people = [d for d in OracleDetector(robots=False).detect(obs) if d.box[3] - d.box[1] >= 10]
+        ids = [d.extra["seg_id"] for d in people]
+        if frame.target not in ids or len(people) < 2:
+            continue
+        scores = grounder.score(obs.instruction, obs, people)
+        assert np.all((scores >= 0) & (scores <= 1))
+        hits += ids[int(np.argmax(scores))] == frame.target
+        total += 1
+    assert total >= 2 and hits / total >= 0.75
+    neutral = grounder.score("Follow the first person in your line of sight", obs, people)
+    assert np.allclose(neutral, 0.5)
+
+
+def test_text_grounder_swapping_colours_changes_the_choice(frames) -> None:
+    grounder = TextGrounder()
+    a = grounder.text_embedding("Follow the person in the red shirt and blue jeans.")
+    b = grounder.text_embedding("Follow the person in the blue shirt and red jeans.")
+    c = grounder.text_embedding("Your target is the man with a red top and blue pants; chase them.")
+    assert float(a @ c) > float(b @ c)
+
+
+def test_learned_stages_reject_bad_input(frames) -> None:
+    obs = frames[0].observation
+    images = dict(obs.images)
+    images["front"] = images["front"][:50]
+    with pytest.raises(PerceptionInputError, match="front"):
+        CNNDetector().detect(dataclasses.replace(obs, images=images))
+    with pytest.raises(PerceptionInputError, match="right"):
+        CNNDetector().detect(dataclasses.replace(obs, images={k: v for k, v in obs.images.items() if k != "right"}))
+    lidar = np.full_like(obs.lidar, np.nan)
+    assert isinstance(CNNDetector().detect(dataclasses.replace(obs, lidar=lidar)), list)
+    assert CNNEmbedder().embed(obs, []) == []
+
+
+def test_text_encoder_handles_unknown_words_and_padding() -> None:
+    vocab = Vocabulary(["follow", "red", "shirt"])
+    tokens = vocab.encode(["follow red shirt", "zzz"])
+    assert tokens.shape == (2, 3) and tokens[1, 0] == 1 and tokens[1, 1] == 0
+    net = TextEncoder(len(vocab)).eval()
+    with torch.no_grad():
+        alone = net(vocab.encode(["zzz"]))
+        padded = net(tokens)[1:]
+    torch.testing.assert_close(alone, padded, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.slow
+def test_training_runs_deterministically_with_tiny_budget(tmp_path: Path) -> None:
+    from comatrack.learning.perception_training import TrainArgs, train
+
+    args = dict(episodes=1, duel_episodes=0, every=10, steps=20, detector_epochs=1, embed_steps=3, batch=8,
+                threads=1, cache=str(tmp_path / "frames.pkl"))
+    first = train(TrainArgs(out=str(tmp_path / "a.pt"), **args), log=lambda *_: None)
+    second = train(TrainArgs(out=str(tmp_path / "b.pt"), **args), log=lambda *_: None)
+    for key in ("detector", "crop", "text"):
+        for name, tensor in first[key].items():
+            torch.testing.assert_close(tensor, second[key][name], rtol=0, atol=0, msg=f"{key}.{name}")
+    loaded = CNNDetector(checkpoint=str(tmp_path / "a.pt"))
+    assert isinstance(loaded.detect(render(SyntheticScene())), list)
