@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from comatrack.contract import MAX_ACCEL, MAX_SPEED, ROBOT_RADIUS, CertifiedPlan, Obstacles, OpponentBelief, RobotState
+from comatrack.contract import (
+    MAX_ACCEL, MAX_SPEED, ROBOT_RADIUS, CertifiedPlan, Controller, Obstacles, OpponentBelief, RobotState, SafetyFilter,
+)
 from comatrack.planning.kinematics import (
     brake_velocities, casadi_step, lidar_points, rollout, shift_velocities, waypoints_to_velocities,
 )
@@ -60,10 +65,21 @@ def opponent_clearance(velocities: np.ndarray, opponent: OpponentBelief, config:
     return np.linalg.norm(poses[1:, :2] - centres, axis=1) - radius
 
 
-def test_registry_names() -> None:
+def test_registry_names_and_protocols() -> None:
     assert {"mpc", "none"} <= set(names("safety"))
     assert isinstance(build("safety", "mpc"), MPCSafetyFilter)
-    assert "velocity" in names("controller")
+    assert isinstance(build("safety", "mpc"), SafetyFilter) and isinstance(build("safety", "none"), SafetyFilter)
+    assert "velocity" in names("controller") and isinstance(build("controller", "velocity"), Controller)
+
+
+@pytest.mark.slow
+def test_benchmark_runs_with_a_tiny_budget() -> None:
+    spec = importlib.util.spec_from_file_location("planning_benchmark", Path(__file__).parents[1] / "benchmarks" / "planning.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    result = module.run(episodes=1, steps=10, random=5, repeats=3)
+    assert len(result["certify"]) == 10 and result["closed_loop"]["agree"] == 10
+    assert set(result["flow"]) == {(5, 1), (5, 16), (10, 1), (10, 16), "propose"}
 
 
 def test_casadi_model_matches_numpy_rollout_and_inverse() -> None:
@@ -158,6 +174,17 @@ def test_safe_plan_is_returned_unchanged(mpc: MPCSafetyFilter) -> None:
         assert np.allclose(plan.velocities, u, atol=1e-5)
         assert np.allclose(plan.waypoints, proposal, atol=1e-5)
         assert plan.correction < 1e-4 and plan.slack < 1e-6
+
+
+def test_curved_plan_around_a_pillar_is_left_alone(mpc: MPCSafetyFilter) -> None:
+    # a tight left arc (radius 0.5 m) around a pillar at its centre: 0.5 m from every waypoint, so safe,
+    # although the straight line from the start to the last waypoint passes 0.27 m from the pillar
+    u = np.tile([1.0, 0.0, 2.0], (5, 1))
+    proposal = rollout(u)
+    pillar = np.array([[0.0, 0.5]])
+    mpc.reset()
+    plan = mpc.certify(proposal, RobotState(u[0]), Obstacles(None, pillar))
+    assert plan.success and np.allclose(plan.velocities, u, atol=1e-5)
 
 
 def _head_on():

@@ -15,9 +15,9 @@ normals ``n_j = dg_j/dp`` come from casadi Jacobians of the same symbols. Keep-o
 the opponent's predicted centre ``c + v t_k`` with radius ``r_opp + ROBOT_RADIUS + margin`` inflated by
 ``covariance_scale`` times the standard deviation of the predicted position (largest eigenvalue), and
 the ``n_obstacle_points`` lidar points nearest the reference pose with radius ``ROBOT_RADIUS + margin``.
-Each disc is linearised at the point nearest to it on the straight line from the robot's start to the
-reference pose (so the half-space contains that line and stopping short stays feasible); if that line
-crosses the disc, at the start, so the half-space keeps the robot on its own side.
+Each disc is linearised at the point of the reference path's last chord nearest to it (so a clear
+reference stays feasible); if the reference path crossed the disc earlier, at the last reference pose
+before the crossing, so the half-space keeps the robot on its own side (:func:`tunnel_aware_anchors`).
 A tangent half-space excludes the whole disc, so the linearised keep-out is conservative; the QP's radii
 also carry a small ``backoff`` that absorbs the error of the linearised dynamics.
 
@@ -135,8 +135,7 @@ class Linearization:
     current velocity (clipped to the bounds). Keep-out rows ``j`` (R = H * (1 + n_obstacle_points)):
     ``row_step`` (R,) the step ``k`` in 1..H they constrain, ``centres`` (R, 2) m, ``radii`` (R,) m
     (including ``backoff``), ``active`` (R,) bool (inactive rows are unconstrained), ``anchors`` (R, 2) the
-    point where each row's distance is linearised: the point of the segment start -> reference pose
-    nearest the centre, or the start when that segment crosses the disc (the reference "tunnelled").
+    point where each row's distance is linearised (see :func:`tunnel_aware_anchors`).
     """
 
     u_prop: np.ndarray
@@ -266,6 +265,31 @@ def select_points(points: np.ndarray, dist: np.ndarray, count: int, max_range: f
         chosen.append(first)
         available &= apart[first]
     return order[chosen]
+
+
+def tunnel_aware_anchors(path: np.ndarray, row_step: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """Linearisation points (R, 2) of keep-out rows on the reference polyline ``path`` (H+1, 2).
+
+    Row ``j`` constrains pose ``k = row_step[j]``. If no chord ``[path[i-1], path[i]]``, ``i <= k``, comes
+    within ``radii[j]`` of ``centres[j]``, the anchor is the point of chord ``k`` nearest the centre (its
+    tangent half-space contains that chord, so a clear reference stays feasible). Otherwise the reference
+    tunnelled through the disc at the first such chord ``i``: the anchor is ``path[i-1]``, the last pose on
+    the robot's side. The radii are the certified ones, so a plan that just clears a disc keeps its
+    anchor from one SQP iteration to the next.
+    """
+    start, end = path[:-1], path[1:]  # chords (H, 2)
+    seg = end - start
+    rel = centres[:, None, :] - start[None, :, :]  # (R, H, 2)
+    along = np.clip(np.einsum("rhi,hi->rh", rel, seg) / np.maximum(np.einsum("hi,hi->h", seg, seg), 1e-12), 0.0, 1.0)
+    nearest = start[None] + along[..., None] * seg[None]  # (R, H, 2)
+    hits = np.linalg.norm(nearest - centres[:, None, :], axis=2) < radii[:, None]
+    hits &= np.arange(1, len(seg) + 1)[None, :] <= row_step[:, None]
+    rows = np.arange(len(row_step))
+    anchors = nearest[rows, row_step - 1]
+    tunnelled = hits.any(axis=1)
+    first = np.argmax(hits, axis=1)
+    anchors[tunnelled] = path[first[tunnelled]]
+    return anchors
 
 
 def plan_cost(u: np.ndarray, poses: np.ndarray, lin: Linearization, config: MPCConfig) -> float:
@@ -494,17 +518,8 @@ class MPCSafetyFilter:
                 n = len(chosen)
                 centres[rows[:n]], active[rows[:n]] = points[chosen], True
                 radii[rows[:n]] = cfg.robot_radius + cfg.margin + cfg.backoff
-        # linearise each disc at the point of the segment start -> reference pose nearest to it: the
-        # tangent half-space then contains that whole segment (stopping short stays feasible); if the
-        # segment crosses the disc (the reference "tunnelled"), at the start instead
-        reference = x_bar[self._row_step, :2]
-        along = np.clip(np.einsum("ri,ri->r", centres, reference)
-                        / np.maximum(np.einsum("ri,ri->r", reference, reference), 1e-12), 0.0, 1.0)
-        anchors = along[:, None] * reference
-        # (tested against the certified radius, without the backoff: a plan that just clears it keeps
-        # its direction, so the SQP does not flip between the two anchors)
-        crossing = active & (np.linalg.norm(anchors - centres, axis=1) < radii - cfg.backoff - cfg.clearance_tolerance)
-        anchors[crossing] = 0.0
+        anchors = tunnel_aware_anchors(x_bar[:, :2], self._row_step, centres,
+                                       radii - cfg.backoff - cfg.clearance_tolerance)
         # an anchor on a centre has no normal: step off it toward the start (or backwards)
         bad = active & (np.linalg.norm(anchors - centres, axis=1) < 1e-6)
         if np.any(bad):
