@@ -10,9 +10,7 @@ import torch
 
 from comatrack.contract import OpponentBelief, ProposerInput, TargetBelief
 from comatrack.planning.condition import ConditionConfig, condition_dim, encode_condition, lidar_sectors
-from comatrack.planning.flow_matching import (
-    ConditionalFlowMatcher, chain_log_prob, euler_sample, stochastic_sample, time_grid,
-)
+from comatrack.planning.flow_matching import ConditionalFlowMatcher, euler_sample, stochastic_sample, time_grid
 from comatrack.planning.flow_model import FlowModelConfig, FlowWaypointModel, load_checkpoint, save_checkpoint
 from comatrack.planning.flow_proposer import FlowProposer, FlowProposerConfig
 from comatrack.planning.flow_train import FlowTrainConfig, train_flow

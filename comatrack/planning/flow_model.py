@@ -17,7 +17,6 @@ import torch
 from torch import nn
 
 from comatrack.contract import N_WAYPOINTS
-from comatrack.geometry import wrap_angle
 from comatrack.planning import _checks
 from comatrack.planning.condition import ConditionConfig
 from comatrack.planning.flow_matching import chain_log_prob, euler_sample, stochastic_sample

@@ -6,33 +6,37 @@ Problem (one sequential-QP iterate, built once, parameters updated per call)::
          + sum_j rho_1 s_j + rho_2 s_j^2
     s.t. x_{k+1} = f(xb_k, ub_k) + A_k (x_k - xb_k) + B_k (u_k - ub_k),  x_0 = 0        (dynamics)
          |u_k| <= MAX_SPEED,  |u_k - u_{k-1}| <= MAX_ACCEL * dt,  u_{-1} = current velocity
-         g_j(xb) + n_j' (p_k - pb_k) + s_j >= R_j,  s_j >= 0                            (keep-out)
+         g_j(a_j) + n_j' (p_k - a_j) + s_j >= R_j,  0 <= s_j <= max_slack               (keep-out)
 
 ``u^p``/``p^p``/``th^p`` are the proposal converted by the exact inverse kinematics; ``(xb, ub)`` the
 linearisation point: the proposal projected onto the speed/acceleration limits (then the previous QP
 iterate). ``f`` is :func:`~comatrack.planning.kinematics.casadi_step`; ``A_k, B_k`` and the keep-out
-normals ``n_j = dg_j/dp`` come from casadi Jacobians of the same symbols. Keep-out rows, per step ``k``:
+normals ``n_j = dg_j/dp`` (``g_j = |p - c_j|`` at the anchor ``a_j``) come from casadi Jacobians of
+the same symbols. Keep-out rows, per step ``k``:
 the opponent's predicted centre ``c + v t_k`` with radius ``r_opp + ROBOT_RADIUS + margin`` inflated by
 ``covariance_scale`` times the standard deviation of the predicted position (largest eigenvalue), and
-the ``n_obstacle_points`` lidar points nearest the reference pose with radius ``ROBOT_RADIUS + margin``.
+the ``n_obstacle_points`` lidar points nearest the reference pose (at least ``point_separation`` apart)
+with radius ``ROBOT_RADIUS + margin``.
 Each disc is linearised at the point of the reference path's last chord nearest to it (so a clear
 reference stays feasible); if the reference path crossed the disc earlier, at the last reference pose
 before the crossing, so the half-space keeps the robot on its own side (:func:`tunnel_aware_anchors`).
 A tangent half-space excludes the whole disc, so the linearised keep-out is conservative; the QP's radii
-also carry a small ``backoff`` that absorbs the error of the linearised dynamics.
+also carry a small ``backoff`` that absorbs the error of the linearised dynamics. The slack is soft
+inside a small band and hard beyond it: needing more than ``max_slack`` makes the QP infeasible.
 
-After each QP the velocities are rolled out through the nonlinear model; the plan is certified only if
-the QP solved, the largest slack is at most ``max_slack`` and the rollout keeps every keep-out radius
-(all obstacle points, not just the selected ones) within ``clearance_tolerance``. Otherwise the problem
-is re-linearised at the iterate (up to ``sqp_iterations``), and then the fallback chain runs: the previous
-certified plan shifted by one control step if it is still clear, else a brake; both with ``success=False``.
-``certify`` never raises.
+After each QP the velocities are rolled out through the nonlinear model; an iterate is certified if the
+QP solved and the rollout keeps every keep-out radius (all obstacle points, not only the selected ones)
+to within the slack used plus ``clearance_tolerance``. The problem is re-linearised at each iterate (up
+to ``sqp_iterations``, stopping when the iterate repeats) and the certified iterate of least tracking
+cost is returned. With none, the fallback chain runs: the previous certified plan shifted by one control
+step if it is still clear of the current obstacles and reachable from the current velocity, else a
+brake at the acceleration limits; both with ``success=False``. ``certify`` never raises.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -304,8 +308,11 @@ def plan_cost(u: np.ndarray, poses: np.ndarray, lin: Linearization, config: MPCC
 class MPCSafetyFilter:
     """Minimally invasive MPC safety filter; see the module docstring for the problem.
 
-    ``certify(waypoints (H, 3), state, obstacles) -> CertifiedPlan``. ``last_info`` holds the last call's
-    diagnostics (iterations, OSQP status, solve time, fallback reason); ``stats`` counts calls and fallbacks.
+    ``certify(waypoints (H, 3), state, obstacles) -> CertifiedPlan``: velocities (H, 3) and the poses
+    they reach; ``correction`` is the Frobenius norm of (certified - proposed) velocities (m/s and rad/s
+    mixed), ``slack`` the largest keep-out slack used (m). Call once per control step (``replan_dt``) and
+    :meth:`reset` at episode start. ``last_info`` holds the last call's diagnostics (SQP iterations, OSQP
+    status, solve time, clearance, fallback reason); ``stats`` counts calls and plans by source.
     """
 
     def __init__(self, config: MPCConfig | None = None) -> None:
