@@ -143,9 +143,9 @@ def test_certified_plan_keeps_radius_whenever_feasible(mpc: MPCSafetyFilter, ref
             assert np.allclose(plan.waypoints, rollout(plan.velocities), atol=1e-9)
         else:
             assert plan.source in ("previous", "brake")
-    # the SQP can lose a feasible instance to linearisation error (then it falls back, never certifies
-    # an unsafe plan); on these adversarial instances that is rare
-    assert feasible >= 20 and feasible_certified >= 0.85 * feasible
+    # the SQP could lose a feasible instance to linearisation error (it would fall back, never certify
+    # an unsafe plan); on these adversarial instances that is rare (about 1 in 100 on other seeds)
+    assert feasible >= 20 and feasible_certified >= 0.95 * feasible
 
 
 def test_keeps_clear_of_lidar_points(mpc: MPCSafetyFilter) -> None:

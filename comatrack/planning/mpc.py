@@ -26,8 +26,9 @@ inside a small band and hard beyond it: needing more than ``max_slack`` makes th
 
 After each QP the velocities are rolled out through the nonlinear model; an iterate is certified if the
 QP solved and the rollout keeps every keep-out radius (all obstacle points, not only the selected ones)
-to within the slack used plus ``clearance_tolerance``. The problem is re-linearised at each iterate (up
-to ``sqp_iterations``, stopping when the iterate repeats) and the certified iterate of least tracking
+to within the slack used plus ``clearance_tolerance``. The problem is re-linearised at each iterate (at
+the midpoint back toward the previous point when the iterate's rollout broke a radius: a damped step),
+up to ``sqp_iterations``, stopping when the iterate repeats; the certified iterate of least tracking
 cost is returned. With none, the fallback chain runs: the previous certified plan shifted by one control
 step if it is still clear of the current obstacles and reachable from the current velocity, else a
 brake at the acceleration limits; both with ``success=False``. ``certify`` never raises.
@@ -99,8 +100,8 @@ class MPCConfig:
     clearance_tolerance: float = 1e-3
     """Allowed violation of a keep-out radius by the nonlinear rollout (m)."""
     sqp_iterations: int = 5
-    """Most QP solves per call, each re-linearised at the last iterate; the certified iterate of least
-    tracking cost is kept."""
+    """Most QP solves per call, each re-linearised at the last iterate (damped by half after a rollout that
+    broke a radius); the certified iterate of least tracking cost is kept."""
     sqp_tolerance: float = 1e-2
     """Stop iterating when the iterate moves the velocities by less than this (max abs, m/s or rad/s)."""
     eps_abs: float = 1e-6
@@ -606,7 +607,8 @@ class MPCSafetyFilter:
             u = project_velocities(sol.u, lin.v0, cfg)  # removes solver-tolerance excursions only
             poses = rollout(u, cfg.dt)
             worst = float(np.min(clearance(poses, steps, centres, radii), initial=np.inf))
-            if worst >= -(max(slack, 0.0) + cfg.clearance_tolerance):
+            certified = worst >= -(max(slack, 0.0) + cfg.clearance_tolerance)
+            if certified:
                 cost = plan_cost(u, poses, lin, cfg)
                 if best is None or cost < best_cost:
                     best, best_cost = CertifiedPlan(u, poses, True, float(np.linalg.norm(u - lin.u_prop)),
@@ -618,7 +620,7 @@ class MPCSafetyFilter:
                 break  # converged: the linearisation point reproduces itself
             if before is not None and np.max(np.abs(u - before)) <= cfg.sqp_tolerance:
                 break  # a 2-cycle (the anchors switch back and forth): the best of the two is kept
-            before, u_bar = lin.u_bar, u
+            before, u_bar = lin.u_bar, (u if certified else 0.5 * (lin.u_bar + u))
         if best is not None:
             info.pop("reason", None)
         return best, info
