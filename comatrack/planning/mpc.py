@@ -255,7 +255,7 @@ def project_velocities(u: np.ndarray, v0: np.ndarray, config: MPCConfig) -> np.n
 def select_points(points: np.ndarray, dist: np.ndarray, count: int, max_range: float, separation: float) -> np.ndarray:
     """Indices of up to ``count`` points nearest first (``dist`` (P,) m), within ``max_range``, each at
     least ``separation`` from those already chosen (so one wall patch does not take every row)."""
-    scan = min(16 * count, len(dist))  # scanning the nearest few suffices, and bounds the work
+    scan = min(8 * count, len(dist))  # scanning the nearest few suffices, and bounds the work
     order = np.argpartition(dist, scan - 1)[:scan] if scan < len(dist) else np.arange(len(dist))
     order = order[np.argsort(dist[order])]
     order = order[dist[order] <= max_range]
