@@ -152,7 +152,9 @@ class ClassicalDetectorConfig:
     person; ``skin_tolerance``: chromaticity distance to a skin tone; ``robot_height`` (m) and ``robot_contrast`` (Lab units): the
     robot test; ``robots``: report robots; ``max_range`` (m) of lidar candidates; ``image_candidates``: also
     look for people the lidar misses (too far, hidden behind something low) from skin-coloured head blobs,
-    placed where the blob's ray meets the plane ``z = head_height`` (m); ``max_head_px``: largest blob."""
+    placed where the blob's ray meets the plane ``z = head_height`` (m); ``max_head_px``: largest blob;
+    ``unverified_range`` (m): within it (or anywhere on the seam between two views) a body whose head no
+    camera can see is a person when it is narrow and continues above robot height."""
 
     jump: float = 0.3
     min_separation: float = 0.3
@@ -169,11 +171,12 @@ class ClassicalDetectorConfig:
     image_candidates: bool = False
     head_height: float = 1.5
     max_head_px: int = 14
+    unverified_range: float = 2.5
 
     def __post_init__(self) -> None:
         require(self.max_head_px >= 2, "max_head_px", "must be >= 2")
         for name in ("jump", "min_separation", "max_width", "body_radius", "box_radius", "person_height",
-                     "robot_height", "max_range", "skin_tolerance", "head_height"):
+                     "robot_height", "max_range", "skin_tolerance", "head_height", "unverified_range"):
             require(getattr(self, name) > 0, name, "must be > 0")
         require(0.0 < self.skin_threshold <= 1.0, "skin_threshold", "must be in (0, 1]")
         require(self.robot_contrast >= 0, "robot_contrast", "must be >= 0")
@@ -283,13 +286,27 @@ class ClassicalDetector:
             return [(v[0], v[1], float(0.5 + 0.5 * min(1.0, max(v[2], 0.0) / 0.3)), "person", v[2]) for v in views]
         contrasts = [(v[0], cue_box, contrast) for v in views
                      for cue_box, contrast in [self._robot_contrast(v[3], centre)] if contrast is not None]
-        if not any(v[4] for v in views) and contrasts and max(k for _, _, k in contrasts) < c.robot_contrast:
+        near = float(np.linalg.norm(centre)) <= c.unverified_range or len(views) >= 2  # close, or on a seam
+        if (near and not any(v[4] for v in views) and contrasts and max(k for _, _, k in contrasts) < c.robot_contrast
+                and max(self._side_contrast(v[3], centre) for v in views) >= c.robot_contrast):
             # head unverifiable (above the image, or on a seam): a body that continues above robot height
             return [(v[0], v[1], 0.5, "person", 0.0) for v in views]
         if not c.robots:
             return []
         return [(view, body, float(min(1.0, k / (2 * c.robot_contrast))), "robot", k)
                 for view, body, k in contrasts if k >= c.robot_contrast]
+
+    def _side_contrast(self, cue: _ViewCues, centre: np.ndarray) -> float:
+        """Largest Lab distance between the body's torso-height column and the columns beside it (a person
+        is narrow; a cabinet or wall is not); 0 when nothing is visible."""
+        h = self.config.person_height
+        body = cue.mean_lab(cue.box(centre, 0.1, 0.55 * h, 0.75 * h))
+        if body is None:
+            body = cue.mean_lab(cue.box(centre, self.config.box_radius, 0.55 * h, 0.75 * h))
+        if body is None:
+            return 0.0
+        sides = [cue.mean_lab(cue.box(centre, 0.1, 0.55 * h, 0.75 * h, lateral)) for lateral in (-0.45, 0.45)]
+        return max((float(np.linalg.norm(body - side)) for side in sides if side is not None), default=0.0)
 
     def _robot_contrast(self, cue: _ViewCues, centre: np.ndarray) -> tuple[np.ndarray | None, float | None]:
         """Robot-sized box and the Lab distance between its mean colour and the band just above it."""
