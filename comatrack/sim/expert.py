@@ -69,15 +69,24 @@ class Expert:
 
     # -- goal -----------------------------------------------------------------------------------
     def goal(self) -> np.ndarray:
-        """Where to stand: ``follow_distance`` behind the target along its trail; closer along the trail
-        when a wall hides the target from there; on the line of sight when the trail folds back."""
+        """Where to stand: ``follow_distance`` behind the target along its trail, or closer along the trail
+        when a wall hides the target from there or the other robot stands there; on the line of sight
+        when the trail folds back on itself."""
         target_xy = self.sim.target.position
-        goal = self._trail_point(self.config.follow_distance)
-        if not segment_clear(self.sim.scene, goal, target_xy, 0.05):
-            goal = self._trail_point(0.65 * self.config.follow_distance)
-        if np.linalg.norm(goal - target_xy) < 0.6 * self.config.follow_distance:
-            goal = self._line_of_sight_point()
-        return goal
+        robots = [r.pose[:2] for name, r in self.sim.robots.items() if name != self.robot]
+        follow = self.config.follow_distance
+        candidates = []
+        for behind in (follow, 0.7 * follow, 0.5 * follow):
+            goal = self._trail_point(behind)
+            if np.linalg.norm(goal - target_xy) < max(0.9, 0.45 * behind):
+                los = self._line_of_sight_point()  # the trail folds back: stand off on the line of sight
+                goal = los if self.sim.scene.clearance_at(los) > self.config.clearance else goal
+            visible = segment_clear(self.sim.scene, goal, target_xy, 0.05)
+            room = min((float(np.linalg.norm(goal - other)) for other in robots), default=np.inf)
+            candidates.append((visible, min(room, 2 * ROBOT_RADIUS + 0.5), -behind, goal))
+            if visible and room > 2 * ROBOT_RADIUS + 0.5:
+                return goal
+        return max(candidates, key=lambda c: c[:3])[3]
 
     def _line_of_sight_point(self) -> np.ndarray:
         robot_xy = self.sim.robots[self.robot].pose[:2]
@@ -123,7 +132,13 @@ class Expert:
         distance = float(np.linalg.norm(to_target))
         if distance < 1.3:
             world_velocity = world_velocity - to_target / max(distance, 1e-6) * (1.3 - distance) * 2.0
-        world_velocity = self._keep_clear(pose[:2], world_velocity, obstacles + self._nearby_blocks(pose[:2]))
+        # keep clear of what is near, judged from where the robot will be a quarter second from now
+        ahead = pose[:2] + rotation(float(pose[2])) @ robot.velocity[:2] * 0.25
+        world_velocity = self._keep_clear(ahead, world_velocity, self._nearby_blocks(pose[:2]))
+        people = [(w.position, w.radius) for w in sim.walkers]
+        robots = [(r.pose[:2], r.radius) for name, r in sim.robots.items() if name != self.robot]
+        world_velocity = self._keep_clear(ahead, world_velocity, people)
+        world_velocity = self._keep_clear(ahead, world_velocity, robots, margin=0.7)
         body_velocity = rotation(float(pose[2])).T @ world_velocity
         bearing = wrap_angle(np.arctan2(to_target[1], to_target[0]) - pose[2])
         yaw_rate = cfg.yaw_gain * bearing
@@ -179,7 +194,7 @@ class Expert:
             normal = offset / distance
             approach = float(velocity @ normal)
             if approach > 0:
-                velocity = velocity - normal * approach * (1.0 - max(gap, 0.0) / margin)
+                velocity = velocity - normal * approach * min(1.0, (margin - gap) / (margin - 0.2))
         return velocity
 
     def _path_to(self, start: np.ndarray, goal: np.ndarray, obstacles: list[tuple[np.ndarray, float]]) -> np.ndarray:
@@ -202,9 +217,10 @@ class Expert:
         for position, r in obstacles:
             if np.linalg.norm(position - goal) < 0.3:
                 continue
-            window, distance = self._disc(position, r + ROBOT_RADIUS + 0.5)
-            free[window] &= distance > r + ROBOT_RADIUS + 0.02
-            penalty[window] += 3.0 * (distance <= r + ROBOT_RADIUS + 0.5)
+            hard = r + ROBOT_RADIUS + (0.25 if r >= ROBOT_RADIUS else 0.02)  # give robots a wider berth
+            window, distance = self._disc(position, hard + 0.5)
+            free[window] &= distance > hard
+            penalty[window] += 3.0 * (distance <= hard + 0.5)
         start_cell, goal_cell = sim.scene.cell(start), sim.scene.cell(goal)
         free[start_cell] = True
         if not free[goal_cell]:

@@ -191,13 +191,14 @@ def sample_episode(suite: str, split: str, index: int, seed: int, phrasing: str 
 
 def _opponent(scene: Scene, tracker: np.ndarray, target: PersonSpec, mode: str,
               rng: np.random.Generator) -> OpponentSpec:
-    """A second robot dog 0.5 m (body gap) ahead of the tracker, slightly to one side, same heading."""
+    """A second robot dog 0.5 m (body gap) ahead of the tracker, slightly to one side, same heading, with
+    room around both robots to get past each other."""
     heading = np.array([np.cos(tracker[2]), np.sin(tracker[2])])
     side = np.array([-heading[1], heading[0]])
     for lateral in rng.permutation([0.35, -0.35, 0.5, -0.5]):
         xy = tracker[:2] + heading * (2 * ROBOT_RADIUS + 0.5) * np.cos(np.arcsin(lateral / 1.1)) + side * lateral
-        if (scene.clearance_at(xy) > ROBOT_RADIUS + 0.1
-                and np.linalg.norm(xy - np.array(target.start[:2])) > ROBOT_RADIUS + PERSON_RADIUS + 0.4):
+        if (scene.clearance_at(xy) > ROBOT_RADIUS + 0.7 and scene.clearance_at(tracker[:2]) > ROBOT_RADIUS + 0.5
+                and np.linalg.norm(xy - np.array(target.start[:2])) > ROBOT_RADIUS + PERSON_RADIUS + 0.6):
             return OpponentSpec((float(xy[0]), float(xy[1]), float(tracker[2])), mode)
     raise _Attempt("no room for the opponent")
 
