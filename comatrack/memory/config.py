@@ -57,6 +57,9 @@ class KalmanMemoryConfig:
     """Factor applied to the velocity per step while a track coasts (people slow down and stop)."""
     gate_chi2: float = 9.21
     """Mahalanobis gate on d^2 = y' S^-1 y (chi-square, 2 dof; 9.21 = 99 %)."""
+    generic_appearance: bool = False
+    """Use appearance in association under a generic instruction too (AT: the others are clones of the
+    target, so an embedder's differences between them are noise; off by default)."""
     appearance_weight: float = 0.5
     """Weight lambda of appearance in the cost (1 - lambda) d^2/gate + lambda d_app/appearance_gate."""
     appearance_gate: float = 0.35
@@ -67,6 +70,8 @@ class KalmanMemoryConfig:
     crossing, or one hiding the other) until the evidence separates them."""
     ambiguity_hold: int = 8
     """Most consecutive steps a track may be held back as ambiguous before it commits (0: never hold)."""
+    ambiguity_max_unseen: int = 3
+    """Only tracks seen within this many steps (or already held) can make a match ambiguous."""
     gallery_size: int = 30
     """Embeddings kept per track for re-identification."""
     reid_speed: float = 1.5
@@ -114,6 +119,7 @@ class KalmanMemoryConfig:
               open_low=True)
         _integers(self, "gallery_size", "n_init", "max_age", "target_max_age", "window")
         _integers(self, "ambiguity_hold", "lock_settle", minimum=0)
+        _integers(self, "ambiguity_max_unseen")
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}, got {self.selection!r}")
 

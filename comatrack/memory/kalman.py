@@ -131,7 +131,8 @@ class KalmanMemory:
         lock = self.selector.lock_id
         reid = self.selector.described
         person_tracks = self.people.step(self._measurements([dets[k] for k in people], person_scores, frame),
-                                         step, protected=lock, appearance_reid=reid)
+                                         step, protected=lock, appearance_reid=reid,
+                                         use_appearance=reid or cfg.generic_appearance)
         self.robots.step(self._measurements([dets[k] for k in robots], scores[robots], frame), step,
                          protected=self.opponent_id)
         target = self.selector.step(person_tracks, self.people.rival_d2, informative)

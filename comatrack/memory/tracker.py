@@ -63,16 +63,17 @@ class MultiObjectTracker:
         return None
 
     def step(self, meas: Measurements, step: int, protected: int | None = None,
-             appearance_reid: bool = False) -> list[Track]:
+             appearance_reid: bool = False, use_appearance: bool = True) -> list[Track]:
         """Advance every track one step and associate ``meas``. ``protected`` is the locked target's track
         id (deleted only after ``target_max_age``); ``appearance_reid`` allows re-identifying coasting
-        tracks by appearance outside the motion gate (only sensible when people look different)."""
+        tracks by appearance outside the motion gate (only sensible when people look different);
+        ``use_appearance=False`` associates on motion alone (galleries are still kept)."""
         cfg = self.cfg
         for t in self.tracks:
             t.predict()
         n = len(meas)
         d2, logdet = mahalanobis_sq(self.tracks, meas.z, meas.R)
-        app = appearance_distance(self.tracks, meas.embeddings, meas.has_embedding)
+        app = appearance_distance(self.tracks, meas.embeddings if use_appearance else None, meas.has_embedding)
         cost = combined_cost(d2, logdet, app, cfg.gate_chi2, cfg.appearance_gate, cfg.appearance_weight)
         free = np.ones(n, dtype=bool)
 
@@ -88,7 +89,7 @@ class MultiObjectTracker:
             matches += self._match_by_appearance(coasting, matches, meas, app, free)
         matches += self._match(tentative, cost, free)
 
-        held = self._ambiguous(matches, confirmed, evidence, cost, has_app=meas.embeddings is not None)
+        held = self._ambiguous(matches, confirmed, evidence, cost, has_app=use_appearance and meas.embeddings is not None)
         self.rival_d2 = {}
         similar = np.isnan(app) | (app <= cfg.appearance_gate)
         in_gate = (d2 <= cfg.gate_chi2) & similar
@@ -136,12 +137,15 @@ class MultiObjectTracker:
             return {}
         margin = cfg.ambiguity_d2 / cfg.gate_chi2 * ((1.0 - cfg.appearance_weight) if has_app else 1.0)
         col_of = {i: j for i, j in matches}
-        confirmed_set = set(confirmed)
+        # only recently seen (or already held) tracks can contest: an old coasting track whose broad
+        # prediction drifts over a well-tracked person must not freeze that person's track
+        live = {i for i in confirmed
+                if self.tracks[i].time_since_update <= cfg.ambiguity_max_unseen or self.tracks[i].ambiguous_steps}
         held: dict[int, float] = {}
         for i, j in matches:
-            if i not in confirmed_set:
+            if i not in live:
                 continue
-            for k in confirmed:
+            for k in live:
                 if k == i or evidence[k, j] >= INFEASIBLE:
                     continue
                 l = col_of.get(k)
