@@ -13,6 +13,7 @@ lists the valid ones.
 
 from __future__ import annotations
 
+from dataclasses import fields, replace
 from typing import Any, Callable, TypeVar
 
 KINDS: tuple[str, ...] = ("detector", "embedder", "grounder", "memory", "proposer", "safety", "controller")
@@ -20,6 +21,7 @@ KINDS: tuple[str, ...] = ("detector", "embedder", "grounder", "memory", "propose
 _REGISTRY: dict[str, dict[str, Callable[..., Any]]] = {kind: {} for kind in KINDS}
 
 T = TypeVar("T")
+C = TypeVar("C")
 
 
 def _check_kind(kind: str) -> dict[str, Callable[..., Any]]:
@@ -58,3 +60,21 @@ def lookup(kind: str, name: str) -> Callable[..., Any]:
 def build(kind: str, name: str, **params: Any) -> Any:
     """Instantiate the stage registered as ``kind``/``name`` with ``params``."""
     return lookup(kind, name)(**params)
+
+
+def make_config(config_type: type[C], config: C | None, overrides: dict[str, Any]) -> C:
+    """``config`` (or the default ``config_type()``) with keyword ``overrides`` applied.
+
+    Stages take ``(config=None, **overrides)`` through this, so a registry ``build`` can pass plain
+    keyword parameters. Unknown names raise ``ValueError`` listing the valid ones; value checks run in
+    the config's ``__post_init__``.
+    """
+    base = config if config is not None else config_type()
+    if not isinstance(base, config_type):
+        raise ValueError(f"config must be a {config_type.__name__}, got {type(base).__name__}")
+    valid = {f.name for f in fields(config_type)}  # type: ignore[arg-type]
+    unknown = sorted(set(overrides) - valid)
+    if unknown:
+        raise ValueError(f"unknown {config_type.__name__} parameter(s) {', '.join(unknown)}; "
+                         f"valid: {', '.join(sorted(valid))}")
+    return replace(base, **overrides) if overrides else base  # type: ignore[type-var]

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from dataclasses import dataclass
 
 import numpy as np
 
 from comatrack.contract import CONTROL_DT, MAX_ACCEL, MAX_SPEED, CertifiedPlan, RobotState
 from comatrack.planning import _checks
-from comatrack.registry import register
+from comatrack.registry import make_config, register
 
 
 @dataclass(frozen=True)
@@ -40,8 +42,8 @@ class VelocityController:
     A non-finite plan or an empty one commands zero velocity.
     """
 
-    def __init__(self, config: VelocityControllerConfig | None = None) -> None:
-        self.config = config or VelocityControllerConfig()
+    def __init__(self, config: VelocityControllerConfig | None = None, **overrides: Any) -> None:
+        self.config = make_config(VelocityControllerConfig, config, overrides)
 
     def command(self, plan: CertifiedPlan, state: RobotState) -> np.ndarray:
         """Normalised body-velocity action ``(vx, vy, wz)`` (3,)."""

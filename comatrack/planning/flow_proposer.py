@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -13,7 +13,7 @@ from comatrack.planning import _checks
 from comatrack.planning.condition import ConditionConfig, condition_dim, encode_condition
 from comatrack.planning.flow_model import FlowWaypointModel, load_checkpoint
 from comatrack.planning.kinematics import hold_waypoints
-from comatrack.registry import register
+from comatrack.registry import make_config, register
 
 
 @dataclass(frozen=True)
@@ -54,8 +54,9 @@ class FlowProposer:
     empty lidar, no target belief) give the stand-still plan and set ``last_error``; the same seed gives
     the same samples."""
 
-    def __init__(self, config: FlowProposerConfig | None = None, model: FlowWaypointModel | None = None) -> None:
-        self.config = config or FlowProposerConfig()
+    def __init__(self, config: FlowProposerConfig | None = None, model: FlowWaypointModel | None = None,
+                 **overrides: Any) -> None:
+        self.config = make_config(FlowProposerConfig, config, overrides)
         condition = self.config.condition
         if model is None:
             if self.config.checkpoint is None:

@@ -7,6 +7,8 @@ the constant command is rolled out over the horizon.
 
 from __future__ import annotations
 
+from typing import Any
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,7 +17,7 @@ from comatrack.contract import N_WAYPOINTS, WAYPOINT_DT, ProposerInput
 from comatrack.planning import _checks
 from comatrack.planning.kinematics import hold_waypoints, rollout
 from comatrack.planning.pursuit import latest_usable
-from comatrack.registry import register
+from comatrack.registry import make_config, register
 
 _VIEW_TURN = {"left": 1.0, "rear": 1.0, "right": -1.0}
 
@@ -57,8 +59,8 @@ class IBVSProposer:
     ``view``. A box in a side or rear view turns the robot toward that view at full yaw rate. Without a
     box it turns toward the belief's bearing; without either it stands still."""
 
-    def __init__(self, config: IBVSConfig | None = None) -> None:
-        self.config = config or IBVSConfig()
+    def __init__(self, config: IBVSConfig | None = None, **overrides: Any) -> None:
+        self.config = make_config(IBVSConfig, config, overrides)
 
     def command(self, inputs: ProposerInput) -> np.ndarray | None:
         """The servo's body velocity (3,) ``(vx, 0, wz)``, or ``None`` when nothing to servo on."""

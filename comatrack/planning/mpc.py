@@ -36,6 +36,8 @@ brake at the acceleration limits; both with ``success=False``. ``certify`` never
 
 from __future__ import annotations
 
+from typing import Any
+
 import time
 from dataclasses import dataclass
 
@@ -52,7 +54,7 @@ from comatrack.planning import _checks
 from comatrack.planning.kinematics import (
     brake_velocities, casadi_step, rollout, shift_velocities, unwrap_headings, waypoints_to_velocities,
 )
-from comatrack.registry import register
+from comatrack.registry import make_config, register
 
 
 @dataclass(frozen=True)
@@ -316,8 +318,8 @@ class MPCSafetyFilter:
     status, solve time, clearance, fallback reason); ``stats`` counts calls and plans by source.
     """
 
-    def __init__(self, config: MPCConfig | None = None) -> None:
-        self.config = config or MPCConfig()
+    def __init__(self, config: MPCConfig | None = None, **overrides: Any) -> None:
+        self.config = make_config(MPCConfig, config, overrides)
         cfg = self.config
         H, M = cfg.horizon, cfg.n_obstacle_points
         self.n_rows = H * (1 + M)

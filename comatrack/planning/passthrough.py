@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -9,7 +11,7 @@ import numpy as np
 from comatrack.contract import N_WAYPOINTS, WAYPOINT_DT, CertifiedPlan, Obstacles, RobotState
 from comatrack.planning import _checks
 from comatrack.planning.kinematics import brake_velocities, rollout, waypoints_to_velocities
-from comatrack.registry import register
+from comatrack.registry import make_config, register
 
 
 @dataclass(frozen=True)
@@ -31,8 +33,8 @@ class PassthroughFilter:
     """``certify`` returns the proposal's exact-inverse velocities (``source="passthrough"``, success);
     a malformed or non-finite proposal gives a brake with ``success=False``. Never raises."""
 
-    def __init__(self, config: PassthroughConfig | None = None) -> None:
-        self.config = config or PassthroughConfig()
+    def __init__(self, config: PassthroughConfig | None = None, **overrides: Any) -> None:
+        self.config = make_config(PassthroughConfig, config, overrides)
 
     def reset(self) -> None:
         """Nothing to forget."""

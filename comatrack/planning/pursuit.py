@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -10,7 +12,7 @@ from comatrack.contract import N_WAYPOINTS, WAYPOINT_DT, ProposerInput, TargetBe
 from comatrack.geometry import wrap_angle
 from comatrack.planning import _checks
 from comatrack.planning.kinematics import hold_waypoints
-from comatrack.registry import register
+from comatrack.registry import make_config, register
 
 
 @dataclass(frozen=True)
@@ -53,8 +55,8 @@ class PursuitProposer:
     from the previous waypoint, at most ``max_speed * dt`` per step, heading turned toward the target at
     most ``max_yaw_rate * dt`` per step. No usable target belief: stand still."""
 
-    def __init__(self, config: PursuitConfig | None = None) -> None:
-        self.config = config or PursuitConfig()
+    def __init__(self, config: PursuitConfig | None = None, **overrides: Any) -> None:
+        self.config = make_config(PursuitConfig, config, overrides)
 
     def propose(self, inputs: ProposerInput) -> np.ndarray:
         """Waypoints (H, 3) in the robot frame."""
