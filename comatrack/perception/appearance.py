@@ -130,8 +130,8 @@ def skin_lut(tolerance: float = 0.022, min_sum: float = 90.0,
 
 def skin_image(image: np.ndarray, tolerance: float = 0.022) -> np.ndarray:
     """Boolean (H, W) skin mask of an RGB uint8 image via :func:`skin_lut`."""
-    q = np.asarray(image) >> 3
-    return skin_lut(float(tolerance))[q[..., 0], q[..., 1], q[..., 2]]
+    q = (np.asarray(image, dtype=np.uint8) >> 3).astype(np.intp)
+    return skin_lut(float(tolerance)).ravel()[(q[..., 0] << 10) | (q[..., 1] << 5) | q[..., 2]]
 
 
 def skin_fraction(pixels: np.ndarray, tolerance: float = 0.022) -> float:

@@ -93,32 +93,50 @@ class _ViewCues:
     projection of robot-frame cylinders to clipped pixel boxes."""
 
     def __init__(self, image: np.ndarray, camera, skin_tolerance: float) -> None:
-        lab = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2LAB)
-        self.skin_mask = skin_image(image, skin_tolerance).astype(np.uint8)
+        self.image = np.ascontiguousarray(image)
+        self.skin_mask = skin_image(self.image, skin_tolerance).astype(np.uint8)
         self.skin = cv2.integral(self.skin_mask)
-        self.lab = cv2.integral(lab.astype(np.float32))
+        self._lab: np.ndarray | None = None
         self.camera = camera
         inverse = np.linalg.inv(camera.extrinsics)
-        self._p = camera.intrinsics @ inverse[:3]  # (3, 4) robot -> homogeneous pixels
+        self._p = (camera.intrinsics @ inverse[:3]).tolist()  # (3, 4) robot -> homogeneous pixels
         self.position = camera.position[:2]
+        self._px, self._py = float(self.position[0]), float(self.position[1])
+        self.axis = camera.extrinsics[:2, 2] / max(float(np.hypot(*camera.extrinsics[:2, 2])), 1e-9)
         self.width, self.height = camera.width, camera.height
+
+    @property
+    def lab(self) -> np.ndarray:
+        """Integral image of the view in OpenCV 8-bit Lab (computed on first use)."""
+        if self._lab is None:
+            self._lab = cv2.integral(cv2.cvtColor(self.image, cv2.COLOR_RGB2LAB).astype(np.float32))
+        return self._lab
+
+    def sees(self, xy: np.ndarray, half_angle: float = np.radians(60.0)) -> bool:
+        """Whether ``xy`` lies within ``half_angle`` of the optical axis (a cheap pre-test)."""
+        d = xy - self.position
+        norm = float(np.hypot(d[0], d[1]))
+        return norm > 1e-6 and (d[0] * self.axis[0] + d[1] * self.axis[1]) / norm >= np.cos(half_angle)
 
     def box(self, xy: np.ndarray, radius: float, z0: float, z1: float, lateral: float = 0.0) -> np.ndarray | None:
         """Clipped pixel box of a cylinder at ``xy`` (moved ``lateral`` m sideways as seen from the camera)."""
-        d = xy - self.position
-        dist = float(np.hypot(*d))
+        dx, dy = float(xy[0]) - self._px, float(xy[1]) - self._py
+        dist = (dx * dx + dy * dy) ** 0.5
         if dist < 1e-6:
             return None
-        n = np.array([-d[1], d[0]]) / dist
-        c = xy + lateral * n
-        pts = np.array([[*(c + radius * n), z0, 1], [*(c - radius * n), z0, 1],
-                        [*(c + radius * n), z1, 1], [*(c - radius * n), z1, 1]])
-        h = pts @ self._p.T
-        if np.any(h[:, 2] < 0.1):
-            return None
-        uv = h[:, :2] / h[:, 2:]
-        x0, y0 = np.clip(uv.min(axis=0), 0, [self.width, self.height])
-        x1, y1 = np.clip(uv.max(axis=0), 0, [self.width, self.height])
+        nx, ny = -dy / dist, dx / dist
+        cx, cy = float(xy[0]) + lateral * nx, float(xy[1]) + lateral * ny
+        (a0, a1, a2, a3), (b0, b1, b2, b3), (c0, c1, c2, c3) = self._p
+        us, vs = [], []
+        for sx, sy in ((cx + radius * nx, cy + radius * ny), (cx - radius * nx, cy - radius * ny)):
+            for z in (z0, z1):
+                w = c0 * sx + c1 * sy + c2 * z + c3
+                if w < 0.1:
+                    return None
+                us.append((a0 * sx + a1 * sy + a2 * z + a3) / w)
+                vs.append((b0 * sx + b1 * sy + b2 * z + b3) / w)
+        x0, x1 = min(max(min(us), 0.0), self.width), min(max(max(us), 0.0), self.width)
+        y0, y1 = min(max(min(vs), 0.0), self.height), min(max(max(vs), 0.0), self.height)
         if x1 - x0 < 1.0 or y1 - y0 < 1.0:
             return None
         return np.array([x0, y0, x1, y1])
@@ -266,7 +284,7 @@ class ClassicalDetector:
         h = c.person_height
         views = []
         for view, cue in cues.items():
-            box = cue.box(centre, c.box_radius, 0.0, h)
+            box = cue.box(centre, c.box_radius, 0.0, h) if cue.sees(centre) else None
             if box is None:
                 continue
             head = cue.box(centre, 0.12, 0.78 * h, 1.08 * h)
