@@ -317,3 +317,40 @@ def test_keyword_grounder_scores_robots_zero() -> None:
     scores = KeywordGrounder().score("Follow the red shirt", obs, dets)
     assert scores[[d.label == "robot" for d in dets].index(True)] == 0.0
     assert scores.max() > 0.3
+
+
+# --- evaluation helpers ---------------------------------------------------------------------------------
+
+def _frame(obs, people):
+    """A labelled frame (as the sim collector makes) from a synthetic observation."""
+    from comatrack.contract import VIEWS
+    from comatrack.learning.perception_data import Frame
+
+    data = {
+        "rgb": np.stack([obs.images[v] for v in VIEWS]), "segmentation": np.stack([obs.segmentation[v] for v in VIEWS]),
+        "lidar": obs.lidar, "lidar_angles": obs.lidar_angles, "lidar_max_range": np.array([obs.lidar_max_range]),
+        "odometry": obs.odometry, "intrinsics": np.stack([obs.cameras[v].intrinsics for v in VIEWS]),
+        "extrinsics": np.stack([obs.cameras[v].extrinsics for v in VIEWS]),
+        "image_size": np.array([obs.cameras["front"].width, obs.cameras["front"].height]), "instruction": "",
+    }
+    labels = {1000 + i: {"xy": np.array([p.x, p.y]), "appearance": {"shirt": p.shirt, "trousers": p.trousers}}
+              for i, p in enumerate(people)}
+    return Frame(obs=data, people=labels, target=1000, episode=0, step=0)
+
+
+def test_detection_scoring_counts_hits_misses_and_false_alarms() -> None:
+    from comatrack.learning.perception_eval import DetectionStats, score_detections
+
+    people = (SyntheticPerson(3.0, 0.5, "red", "black"), SyntheticPerson(-3.0, 1.0, "blue", "white"))
+    frame = _frame(render(_scene(*people)), people)
+    dets = OracleDetector().detect(frame.observation)
+    stats = DetectionStats()
+    matched = score_detections(frame, dets, stats)
+    assert (stats.tp, stats.fp, stats.fn) == (2, 0, 0) and set(matched) == {1000, 1001}
+    assert max(stats.floor_errors) < 0.15
+    spurious = Detection("left", np.array([10.0, 10, 20, 40]), 0.9, extra={"parts": (("left", np.array([10.0, 10, 20, 40])),)})
+    stats = DetectionStats()
+    score_detections(frame, [dets[0], spurious], stats)
+    assert (stats.tp, stats.fp, stats.fn) == (1, 1, 1)
+    summary = stats.summary()
+    assert summary["precision"] == pytest.approx(0.5) and summary["recall"] == pytest.approx(0.5)
