@@ -53,7 +53,7 @@ class KalmanMemoryConfig:
     """Noise floor (m) added in quadrature to every detection's covariance, so R is never singular."""
     initial_velocity_std: float = 1.0
     """Velocity uncertainty (m/s, 1 sigma) of a newborn track."""
-    coast_velocity_decay: float = 0.97
+    coast_velocity_decay: float = 0.99
     """Factor applied to the velocity per step while a track coasts (people slow down and stop)."""
     gate_chi2: float = 9.21
     """Mahalanobis gate on d^2 = y' S^-1 y (chi-square, 2 dof; 9.21 = 99 %)."""
