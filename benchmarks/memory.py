@@ -1,8 +1,16 @@
-"""Per-step cost of the memory update with ten people in view (goal: <= 1 ms on one core).
+"""Memory benchmarks: per-step update cost, and identity metrics on simulator episodes.
 
-Plays the same synthetic stream (ten look-alike walkers around a robot that turns in place, one opponent
-robot, no misses) through each memory and prints the median and 90th-percentile wall time of ``update``.
-Run: ``python benchmarks/memory.py [--steps 600] [--repeats 5]``. Pin one core with ``taskset -c 0``.
+Timing (default): plays one synthetic stream (ten look-alike walkers around a robot that turns in place, one
+opponent robot) through each memory and prints the median and 90th-percentile wall time of ``update``
+(goal: <= 1 ms on one core). Run ``taskset -c 0 python benchmarks/memory.py [--steps 600] [--repeats 5]``.
+
+Identity (``--sim SUITE``): drives ``--episodes`` episodes of a split with the privileged expert, records
+what the detector (``--detector oracle|classical|...``, hsv embedder, keyword grounder) reports each step
+with :class:`comatrack.memory.evaluation.EpisodeRecorder` (ground truth from the oracle's ``seg_id`` or,
+for other detectors, from the true people positions), replays the episodes through ``kalman`` and
+``none`` and prints the fraction of steps on the true target, identity switches per episode and belief
+position error. E.g. ``python benchmarks/memory.py --sim at --detector oracle --episodes 20`` (about 25 s an
+episode on one core). This script joins sim and stages; the memory package itself never imports sim.
 """
 
 from __future__ import annotations
@@ -44,11 +52,67 @@ def time_memory(name: str, episode, repeats: int) -> list[float]:
     return per_step
 
 
+def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_steps: int | None = None):
+    """Expert-driven simulator episodes recorded as memory-evaluation episodes (imports sim lazily)."""
+    import comatrack.perception  # noqa: F401  (registers the perception stages)
+    from comatrack.contract import Observation
+    from comatrack.geometry import world_to_body
+    from comatrack.memory.evaluation import EpisodeRecorder
+    from comatrack.sim.env import TrackEnv
+
+    env = TrackEnv(suite=suite, split=split, observe_segmentation=True, episode_count=episodes, max_steps=max_steps)
+    expert = env.expert()
+    detector, embedder = build("detector", detector_name), build("embedder", "hsv")
+    grounder = build("grounder", "keyword")
+    out = []
+    for index in range(episodes):
+        obs, info = env.reset(options={"episode_index": index})
+        expert.reset()
+        recorder = EpisodeRecorder(info["target_seg_id"])
+        while True:
+            o = Observation.from_dict(obs)
+            raw = detector.detect(o)
+            dets = embedder.embed(o, [d for d in raw if d.box is not None]) + [d for d in raw if d.box is None]
+            scores = grounder.score(o.instruction, o, dets)
+            target_xy = world_to_body(np.asarray(info["target_pose"])[:2], info["robot_pose"])
+            if detector_name == "oracle":
+                recorder.add(dets, scores, o.odometry, target_xy, key="seg_id")
+            else:
+                people = {p["seg_id"]: world_to_body(np.asarray(p["position"])[:2], info["robot_pose"])
+                          for p in info["people"]}
+                recorder.add(dets, scores, o.odometry, target_xy, people_xy=people)
+            obs, _, terminated, truncated, info = env.step(expert(obs, info))
+            if terminated or truncated:
+                break
+        out.append(recorder.episode())
+        print(f"  recorded episode {index}: {len(out[-1])} steps", flush=True)
+    env.close()
+    return out
+
+
+def sim_identity(args: argparse.Namespace) -> None:
+    from comatrack.memory.evaluation import evaluate_memory
+
+    episodes = record_sim(args.sim, args.split, args.detector, args.episodes, args.max_steps)
+    print(f"{args.sim}/{args.split}, detector {args.detector}, {len(episodes)} episodes:")
+    for name in ("kalman", "none"):
+        summary, _ = evaluate_memory(build("memory", name), episodes)
+        print("  " + summary.row(name))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=600, help="steps per pass")
-    parser.add_argument("--repeats", type=int, default=5, help="passes per memory")
+    parser.add_argument("--steps", type=int, default=600, help="steps per timing pass")
+    parser.add_argument("--repeats", type=int, default=5, help="timing passes per memory")
+    parser.add_argument("--sim", default=None, help="suite to measure identity metrics on (at, dt, ...)")
+    parser.add_argument("--split", default="val", help="split of --sim episodes")
+    parser.add_argument("--detector", default="oracle", help="registered detector for --sim")
+    parser.add_argument("--episodes", type=int, default=20, help="episodes for --sim")
+    parser.add_argument("--max-steps", type=int, default=None, help="episode cap for --sim (default: the episode's)")
     args = parser.parse_args()
+    if args.sim:
+        sim_identity(args)
+        return
     episode = stream(args.steps)
     in_view = np.mean([sum(d.label == "person" for d in dets) for dets in episode.detections])
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
