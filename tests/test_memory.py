@@ -278,6 +278,8 @@ def test_detections_without_floor_point_are_ignored() -> None:
     ("target_max_age", True), ("window", 0), ("gallery_size", 0), ("coast_velocity_decay", 0.0),
     ("coast_velocity_decay", 1.2), ("selection", "nearest"), ("reacquire_threshold", -0.1),
     ("merge_distance", -1.0), ("confidence_rate", 0.0), ("grounding_margin", 0.0), ("reid_speed", 0.0),
+    ("ambiguity_d2", 0.0), ("ambiguity_hold", -1), ("ambiguity_max_unseen", 0), ("lock_settle", -2),
+    ("generic_appearance", "yes"),
 ])
 def test_invalid_kalman_parameters_raise(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):

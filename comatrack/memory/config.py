@@ -61,7 +61,7 @@ class KalmanMemoryConfig:
     """Use appearance in association under a generic instruction too (AT: the others are clones of the
     target, so an embedder's differences between them are noise; off by default)."""
     appearance_weight: float = 0.5
-    """Weight lambda of appearance in the cost (1 - lambda) d^2/gate + lambda d_app/appearance_gate."""
+    """Weight lambda of appearance in the cost (1 - lambda) (d^2 + log det S)/gate + lambda d_app/appearance_gate."""
     appearance_gate: float = 0.35
     """Largest cosine distance 1 - max_k <g_k, e> to a track's gallery that may match."""
     ambiguity_d2: float = 8.0
@@ -120,6 +120,8 @@ class KalmanMemoryConfig:
         _integers(self, "gallery_size", "n_init", "max_age", "target_max_age", "window")
         _integers(self, "ambiguity_hold", "lock_settle", minimum=0)
         _integers(self, "ambiguity_max_unseen")
+        if not isinstance(self.generic_appearance, bool):
+            raise ValueError(f"generic_appearance must be a bool, got {self.generic_appearance!r}")
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}, got {self.selection!r}")
 
