@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 
 SUITE_HELP = "stt, dt, at, duel-static, duel-random or duel-competitive"
+PLUGINS = ("comatrack.pipelines",)
+"""Modules that register the pipeline policies (classical, learned, oracle, config files) with the bench."""
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -15,7 +17,7 @@ def _bench(args: argparse.Namespace) -> int:
 
     config = BenchConfig(suite=args.suite, split=args.split, policy=args.policy, opponent_policy=args.opponent_policy,
                          episodes=args.episodes, workers=args.workers, out=args.out, episodes_file=args.episodes_file,
-                         seed=args.seed)
+                         seed=args.seed, overrides=tuple(args.set), plugins=PLUGINS)
     summary = run_bench(config, progress=not args.quiet)
     print(summary_table([summary]), end="")
     print(f"SR {summary['SR']:.1f}  TR {summary['TR']:.1f}  CR {summary['CR']:.1f}  (written to {args.out})")
@@ -35,13 +37,15 @@ def _generate(args: argparse.Namespace) -> int:
 def _video(args: argparse.Namespace) -> int:
     import imageio.v2 as imageio
 
-    from comatrack.sim.bench import BenchConfig, make_env, policy_spec
+    from comatrack.sim.bench import BenchConfig, load_plugins, make_env, policy_spec
 
-    config = BenchConfig(suite=args.suite, split=args.split, policy=args.policy, episodes_file=args.episodes_file)
+    config = BenchConfig(suite=args.suite, split=args.split, policy=args.policy, episodes_file=args.episodes_file,
+                         plugins=PLUGINS)
+    load_plugins(config)
     env = make_env(config)
     env.max_steps_override = args.max_steps
     env.render_mode = "rgb_array"
-    policy = policy_spec(args.policy).factory(env, "tracker")
+    policy = policy_spec(args.policy).factory(env, "tracker", ())
     obs, info = env.reset(options={"episode_index": args.episode})
     if callable(getattr(policy, "reset", None)):
         policy.reset()
@@ -84,7 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="run a policy over a suite and write SR/TR/CR")
     _episode_source(bench)
-    bench.add_argument("--policy", default="expert", help="policy name (expert, gt-servo, ...)")
+    bench.add_argument("--policy", default="expert",
+                       help="expert, gt-servo, classical, oracle, learned or a policy config file (.json/.yaml)")
+    bench.add_argument("--set", action="append", default=[], metavar="SLOT=NAME",
+                       help="swap a stage (proposer=flow) or set a parameter (proposer.follow_distance=2.0)")
     bench.add_argument("--opponent-policy", default=None, help="duel-competitive opponent (default: --policy)")
     bench.add_argument("--episodes", type=int, default=None, help="run only the first N episodes")
     bench.add_argument("--workers", type=int, default=1)

@@ -27,18 +27,21 @@ Policy = Callable[[Any, Any], np.ndarray]
 
 @dataclass(frozen=True)
 class PolicySpec:
-    """How to build a policy for an env: ``factory(env, robot) -> policy`` and the sensors it needs."""
+    """How to build a policy for an env: ``factory(env, robot, overrides) -> policy`` (``overrides``: the
+    bench's ``--set`` items) and the sensors it needs."""
 
-    factory: Callable[[TrackEnv, str], Policy]
+    factory: Callable[[TrackEnv, str, tuple[str, ...]], Policy]
     sensors: str = "all"
     observe_segmentation: bool = False
 
 
 POLICIES: dict[str, PolicySpec] = {
-    "expert": PolicySpec(lambda env, robot: Expert(env.sim, robot, ExpertConfig(
+    "expert": PolicySpec(lambda env, robot, overrides: Expert(env.sim, robot, ExpertConfig(
         follow_distance=2.25 if robot != OPPONENT else 1.25)), sensors="none"),
-    "gt-servo": PolicySpec(lambda env, robot: GTServo(), sensors="front"),
+    "gt-servo": PolicySpec(lambda env, robot, overrides: GTServo(), sensors="front"),
 }
+RESOLVERS: list[Callable[[str], "PolicySpec | None"]] = []
+"""Callables that map a policy name (e.g. a config file path) to a spec, tried after ``POLICIES``."""
 
 
 def register_policy(name: str, spec: PolicySpec) -> None:
@@ -47,9 +50,14 @@ def register_policy(name: str, spec: PolicySpec) -> None:
 
 
 def policy_spec(name: str) -> PolicySpec:
-    if name not in POLICIES:
-        raise KeyError(f"unknown policy {name!r}; valid policies: {', '.join(sorted(POLICIES))}")
-    return POLICIES[name]
+    if name in POLICIES:
+        return POLICIES[name]
+    for resolve in RESOLVERS:
+        spec = resolve(name)
+        if spec is not None:
+            return spec
+    raise KeyError(f"unknown policy {name!r}; valid policies: {', '.join(sorted(POLICIES))} "
+                   "or a policy config file")
 
 
 @dataclass(frozen=True)
@@ -65,6 +73,10 @@ class BenchConfig:
     out: str = "runs/bench"
     episodes_file: str | None = None
     seed: int = 0
+    overrides: tuple[str, ...] = ()
+    """``slot=name`` / ``slot.param=value`` items handed to pipeline policies (``--set``)."""
+    plugins: tuple[str, ...] = ()
+    """Modules imported in every worker before policies are looked up (they register policies)."""
 
 
 _WORKER: dict[str, Any] = {}
@@ -78,16 +90,25 @@ def make_env(config: BenchConfig) -> TrackEnv:
     needs = {spec.sensors, opponent_spec.sensors if config.suite == "duel-competitive" else "none"}
     sensors = next(mode for mode in ("all", "front", "lidar", "none") if mode in needs)
     env = TrackEnv(suite=config.suite, split=config.split, episodes=config.episodes_file, sensors=sensors,
-                   observe_segmentation=spec.observe_segmentation)
+                   observe_segmentation=spec.observe_segmentation or (
+                       config.suite == "duel-competitive" and opponent_spec.observe_segmentation))
     if config.suite == "duel-competitive":
-        env.opponent_policy_arg = opponent_spec.factory(env, OPPONENT)
+        env.opponent_policy_arg = opponent_spec.factory(env, OPPONENT, config.overrides)
     return env
 
 
+def load_plugins(config: BenchConfig) -> None:
+    import importlib
+
+    for module in config.plugins:
+        importlib.import_module(module)
+
+
 def _init_worker(config: BenchConfig) -> None:
+    load_plugins(config)
     env = make_env(config)
     _WORKER["env"] = env
-    _WORKER["policy"] = policy_spec(config.policy).factory(env, "tracker")
+    _WORKER["policy"] = policy_spec(config.policy).factory(env, "tracker", config.overrides)
 
 
 def run_episode(env: TrackEnv, policy: Policy, index: int) -> dict[str, Any]:
@@ -128,6 +149,7 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
     """Run (or resume) a benchmark and write its outputs; returns the summary."""
     if config.workers < 1:
         raise ValueError(f"workers={config.workers} must be at least 1")
+    load_plugins(config)
     policy_spec(config.policy)
     if config.opponent_policy is not None:
         policy_spec(config.opponent_policy)

@@ -1,0 +1,98 @@
+"""TrackingPolicy: presets, swapping stages by config, custom stages, safe stops on bad input."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from comatrack import registry
+from comatrack.contract import N_WAYPOINTS, ProposerInput
+from comatrack.policy import PolicyConfig, StageSpec, TrackingPolicy, load_policy, preset
+from comatrack.sim.env import TrackEnv
+
+
+def _run(policy, env, steps):
+    obs, info = env.reset(seed=0)
+    policy.reset()
+    for _ in range(steps):
+        action = policy(obs, info)
+        assert action.shape == (3,) and np.all(np.abs(action) <= 1)
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    return policy.last_debug
+
+
+@pytest.mark.parametrize("name", ["classical", "oracle"])
+def test_preset_runs_an_episode(name, stt_episode):
+    env = TrackEnv(suite="stt", split="val", episodes=[stt_episode], observe_segmentation=name == "oracle",
+                   max_steps=25)
+    debug = _run(TrackingPolicy(name), env, 25)
+    assert debug.safe_stop is None, debug.safe_stop
+    assert debug.certified is not None and debug.proposed.shape == (N_WAYPOINTS, 3)
+    assert {"detector", "memory", "proposer", "safety", "controller", "total"} <= set(debug.timings)
+    assert debug.memory.target is not None, "the target stands in front of the robot at the start"
+    env.close()
+
+
+def test_swapping_a_stage_by_config_changes_the_stage():
+    base = TrackingPolicy("classical")
+    swapped = TrackingPolicy(preset("classical").with_overrides(["safety=none", "proposer.follow_distance=1.5"]))
+    assert type(base.safety).__name__ != type(swapped.safety).__name__
+    assert swapped.proposer.config.follow_distance == 1.5
+    with pytest.raises(KeyError, match="valid names"):
+        TrackingPolicy(preset("classical").with_overrides(["proposer=teleport"]))
+    with pytest.raises(ValueError, match="unknown stage slot"):
+        preset("classical").with_overrides(["planner=pursuit"])
+
+
+def test_config_file_round_trip(tmp_path):
+    path = tmp_path / "policy.json"
+    import json
+
+    path.write_text(json.dumps(preset("oracle").to_dict()))
+    assert PolicyConfig.from_file(path) == preset("oracle")
+    (tmp_path / "p.yaml").write_text("detector: oracle\ngrounder: keyword\nmemory: none\nproposer: pursuit\nsafety: none\n")
+    policy = load_policy(str(tmp_path / "p.yaml"), ["memory=kalman"])
+    assert type(policy.memory).__name__ == "KalmanMemory"
+    with pytest.raises(ValueError, match="lacks"):
+        PolicyConfig.from_dict({"detector": "oracle"})
+
+
+class StandStill:
+    """A user's own proposer: always holds position."""
+
+    calls = 0
+
+    def __init__(self, **params):
+        self.params = params
+
+    def propose(self, inputs: ProposerInput) -> np.ndarray:
+        StandStill.calls += 1
+        return np.zeros((N_WAYPOINTS, 3))
+
+
+def test_registered_custom_stage_is_used(stt_episode):
+    registry.register("proposer", "test-stand-still")(StandStill)
+    config = replace(preset("classical"), proposer=StageSpec("test-stand-still", {"note": 1}))
+    policy = TrackingPolicy(config)
+    assert isinstance(policy.proposer, StandStill) and policy.proposer.params == {"note": 1}
+    env = TrackEnv(suite="stt", split="val", episodes=[stt_episode], max_steps=3)
+    _run(policy, env, 3)
+    assert StandStill.calls >= 3
+    env.close()
+
+
+def test_act_survives_missing_view_and_nan_lidar(stt_episode):
+    env = TrackEnv(suite="stt", split="val", episodes=[stt_episode], max_steps=5)
+    obs, info = env.reset(seed=0)
+    policy = TrackingPolicy("classical")
+    policy.reset()
+    bad = dict(obs, lidar=np.where(np.arange(len(obs["lidar"])) == 3, np.nan, obs["lidar"]))
+    assert np.all(policy(bad) == 0) and "NaN" in policy.last_debug.safe_stop
+    no_rear = dict(obs, rgb=obs["rgb"][:2])
+    assert np.all(policy(no_rear) == 0) and policy.last_debug.safe_stop
+    assert np.all(policy({"lidar": []}) == 0) and "malformed" in policy.last_debug.safe_stop
+    policy(obs)
+    assert policy.last_debug.safe_stop is None
+    env.close()
