@@ -6,7 +6,6 @@ births and deletions."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
