@@ -18,9 +18,9 @@ import numpy as np
 class GTServoConfig:
     """Gains of the servo; ``desired_area`` is the box area (fraction of the image) to hold."""
 
-    yaw_gain: float = 1.5
-    forward_gain: float = 12.0
-    desired_area: float = 0.06
+    yaw_gain: float = 2.0
+    forward_gain: float = 25.0
+    desired_area: float = 0.05
     search_yaw: float = 0.5
 
     def __post_init__(self) -> None:
