@@ -17,3 +17,18 @@ def test_quickstart(tmp_path):
     outcome = load("01_quickstart").run(suite="stt", split="val", episode=0, video=str(tmp_path / "q.mp4"),
                                         max_steps=10)
     assert outcome["steps"] <= 10 and (tmp_path / "q.mp4").exists()
+
+
+def test_swap_stages():
+    results = load("02_swap_stages").run(suite="stt", episodes=1, max_steps=8,
+                                         variants={"oracle": [], "memory=none": ["memory=none"]})
+    assert set(results) == {"oracle", "memory=none"} and all(r["episodes"] == 1 for r in results.values())
+
+
+def test_custom_stage():
+    module = load("04_custom_stage")
+    outcome = module.run(max_steps=8)
+    assert outcome["steps"] <= 8
+    from comatrack import registry
+
+    assert registry.lookup("proposer", "straight-line") is module.StraightLineProposer
