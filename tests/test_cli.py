@@ -48,3 +48,19 @@ def test_video(tmp_path, episodes_file):
     assert main(["video", "--suite", "stt", "--split", "val", "--episodes-file", str(episodes_file), "--episode", "0",
                  "--max-steps", "15", "--out", str(out)]) == 0
     assert out.stat().st_size > 1000
+
+
+def test_resume_ignores_records_of_other_episodes_or_policies(tmp_path, episodes_file):
+    out = tmp_path / "run"
+    base = ["bench", "--suite", "stt", "--split", "val", "--episodes-file", str(episodes_file), "--out", str(out),
+            "--quiet", "--episodes", "1"]
+    assert main(base + ["--policy", "expert"]) == 0
+    record = json.loads((out / "episodes.jsonl").read_text())
+    record["episode_hash"] = "0" * 16  # as if the episode file had changed since
+    (out / "episodes.jsonl").write_text(json.dumps(record) + "\n")
+    assert main(base + ["--policy", "expert"]) == 0
+    fresh = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(fresh) == 1 and fresh[0]["episode_hash"] != "0" * 16
+    assert main(base + ["--policy", "gt-servo"]) == 0  # another policy: its own records
+    assert json.loads((out / "summary.json").read_text())["policy"] == "gt-servo"
+    assert all(json.loads(l)["policy"] == "gt-servo" for l in (out / "episodes.jsonl").read_text().splitlines())

@@ -7,6 +7,7 @@ and skips what is done), ``summary.json`` and ``summary.md``. Policies are looke
 
 from __future__ import annotations
 
+import hashlib
 import json
 import multiprocessing
 import time
@@ -109,6 +110,13 @@ def _init_worker(config: BenchConfig) -> None:
     env = make_env(config)
     _WORKER["env"] = env
     _WORKER["policy"] = policy_spec(config.policy).factory(env, "tracker", config.overrides)
+    _WORKER["policy_name"] = config.policy
+
+
+def episode_fingerprint(episode) -> str:
+    """A short hash of an episode's content: a resumed run only reuses records of identical episodes."""
+    text = json.dumps(episode.to_dict(), sort_keys=True, default=float)
+    return hashlib.sha1(text.encode()).hexdigest()[:16]
 
 
 def run_episode(env: TrackEnv, policy: Policy, index: int) -> dict[str, Any]:
@@ -122,15 +130,19 @@ def run_episode(env: TrackEnv, policy: Policy, index: int) -> dict[str, Any]:
         obs, _, terminated, truncated, info = env.step(policy(obs, info))
         if terminated or truncated:
             break
-    return {"episode_index": index, "episode_id": info["episode_id"], **info["outcome"],
+    return {"episode_index": index, "episode_id": info["episode_id"], "episode_hash": episode_fingerprint(env.episode),
+            **info["outcome"],
             "reference_length": info["reference_length"], "wall_time_s": round(time.perf_counter() - start, 3)}
 
 
 def _worker_run(index: int) -> dict[str, Any]:
-    return run_episode(_WORKER["env"], _WORKER["policy"], index)
+    record = run_episode(_WORKER["env"], _WORKER["policy"], index)
+    record["policy"] = _WORKER["policy_name"]
+    return record
 
 
-def _done(path: Path) -> dict[int, dict[str, Any]]:
+def _done(path: Path, fingerprints: list[str], policy: str) -> dict[int, dict[str, Any]]:
+    """Records of ``path`` that belong to this run: same episode content at the same index, same policy."""
     done: dict[int, dict[str, Any]] = {}
     if path.exists():
         for line in path.read_text().splitlines():
@@ -139,9 +151,12 @@ def _done(path: Path) -> dict[int, dict[str, Any]]:
                 continue
             try:
                 record = json.loads(line)
-            except json.JSONDecodeError:
+                index = int(record["episode_index"])
+            except (json.JSONDecodeError, KeyError, ValueError):
                 continue  # a line cut short by an interruption: rerun that episode
-            done[int(record["episode_index"])] = record
+            if (0 <= index < len(fingerprints) and record.get("episode_hash") == fingerprints[index]
+                    and record.get("policy") == policy):
+                done[index] = record
     return done
 
 
@@ -158,8 +173,13 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
     log = out / "episodes.jsonl"
     probe = TrackEnv(suite=config.suite, split=config.split, episodes=config.episodes_file, sensors="none")
     total = len(probe.episodes) if config.episodes is None else min(config.episodes, len(probe.episodes))
+    fingerprints = [episode_fingerprint(probe.episodes[i]) for i in range(total)]
     probe.close()
-    done = _done(log)
+    done = _done(log, fingerprints, config.policy)
+    if log.exists() and len(log.read_text().splitlines()) != len(done):
+        # records of other episode content or another policy: set the file aside, keep what still holds
+        log.replace(log.with_suffix(".jsonl.old"))
+        log.write_text("".join(json.dumps(done[i]) + "\n" for i in sorted(done)))
     todo = [i for i in range(total) if i not in done]
     bar = None
     if progress:
