@@ -60,12 +60,12 @@ def load_models(path: str | Path = DEFAULT_CHECKPOINT) -> LearnedModels:
 
 @dataclass(frozen=True)
 class CNNDetectorConfig:
-    """``checkpoint``: path of the trained weights; ``threshold``: heatmap score to keep a peak;
+    """``checkpoint``: path of the trained weights; ``threshold``: heatmap score to keep a peak (0.4: the best precision/recall balance on train frames);
     ``fuse_distance`` (m): floor distance merging one body seen in two views; ``use_lidar``: refine range;
     ``body_radius`` (m); ``pixel_sigma`` (px): box-edge noise; ``robot_height`` (m); ``robots``."""
 
     checkpoint: str = str(DEFAULT_CHECKPOINT)
-    threshold: float = 0.3
+    threshold: float = 0.4
     fuse_distance: float = 0.7
     use_lidar: bool = True
     body_radius: float = 0.2
