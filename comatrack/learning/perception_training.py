@@ -9,7 +9,10 @@
    compositional augmentation grammar (:mod:`comatrack.perception.phrases`).
 4. Save one checkpoint (``torch.load(..., weights_only=True)``): state dicts, vocabulary and config.
 
-Entry point: :func:`main` (``argv`` as for argparse) or :func:`train` with :class:`TrainArgs`.
+Entry point: :func:`main` (``argv`` as for argparse) or :func:`train` with :class:`TrainArgs`. The defaults
+are the settings of the shipped checkpoint (``comatrack/perception/data/perception_cnn.pt``): about 1650
+frames, 2060 detector steps and 2000 encoder steps; on 2 idle cores roughly 5 min of rendering and 12 min
+of training. Results are bit-identical for the same frames and ``threads``.
 """
 
 from __future__ import annotations
@@ -50,13 +53,13 @@ class TrainArgs:
     """control steps rendered per episode"""
     cache: str = ""
     """pickle file caching the rendered frames (empty: no cache)"""
-    detector_epochs: int = 12
+    detector_epochs: int = 10
     """passes over the views for the detector"""
-    embed_steps: int = 1500
+    embed_steps: int = 2000
     """optimiser steps of the crop/text encoders"""
     batch: int = 32
     """detector batch size (views)"""
-    lr: float = 2e-3
+    lr: float = 3e-3
     """Adam learning rate"""
     dim: int = 32
     """embedding size"""
