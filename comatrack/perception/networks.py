@@ -124,10 +124,11 @@ def crop_batch(images: list[np.ndarray], boxes: list[np.ndarray]) -> torch.Tenso
 
 
 def decode(heat: torch.Tensor, size: torch.Tensor, offset: torch.Tensor, threshold: float = 0.3,
-           max_per_image: int = 16) -> list[list[tuple[np.ndarray, float, int]]]:
+           max_per_image: int = 16, nms_iou: float = 0.5) -> list[list[tuple[np.ndarray, float, int]]]:
     """Per image, ``(box (4,) px, score, class index)`` for heatmap peaks above ``threshold``.
 
-    ``heat`` are logits (B, C, h, w); peaks are local maxima over 3x3 across classes.
+    ``heat`` are logits (B, C, h, w); peaks are local maxima over 3x3 across classes; a box overlapping a
+    better-scored one by more than ``nms_iou`` is dropped (two peaks on one body).
     """
     prob = torch.sigmoid(heat)
     best, cls = prob.max(dim=1)  # (B, h, w)
@@ -144,7 +145,17 @@ def decode(heat: torch.Tensor, size: torch.Tensor, offset: torch.Tensor, thresho
             cy = (y + 0.5 + float(offset[b, 1, y, x])) * STRIDE
             bw = float(torch.exp(size[b, 0, y, x].clamp(-3, 4))) * STRIDE
             bh = float(torch.exp(size[b, 1, y, x].clamp(-3, 4))) * STRIDE
-            dets.append((np.array([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2]), float(scores[k]),
-                         int(cls[b, y, x])))
+            box = np.array([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2])
+            if all(_iou(box, kept) <= nms_iou for kept, _, _ in dets):  # peaks arrive best first
+                dets.append((box, float(scores[k]), int(cls[b, y, x])))
         results.append(dets)
     return results
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    w = min(a[2], b[2]) - max(a[0], b[0])
+    h = min(a[3], b[3]) - max(a[1], b[1])
+    if w <= 0 or h <= 0:
+        return 0.0
+    inter = w * h
+    return float(inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter))
