@@ -118,7 +118,7 @@ def reid_rank1(frames: list, embedder, gap: int = 2) -> tuple[float, int]:
                     continue
                 total += 1
                 hits += g_ids[int(np.argmax(g @ det.embedding))] == sid
-    return hits / max(total, 1), total
+    return (hits / total if total else float("nan")), total
 
 
 def grounding_top1(frames: list, embedder, grounder) -> dict[str, tuple[float, int]]:
