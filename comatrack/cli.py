@@ -1,4 +1,5 @@
-"""The ``comatrack`` command line: ``bench``, ``episodes generate``, ``video`` and ``report``."""
+"""The ``comatrack`` command line: ``bench``, ``episodes generate``, ``video``, ``report``,
+``eval-perception`` and ``train-perception``."""
 
 from __future__ import annotations
 
@@ -118,13 +119,27 @@ def build_parser() -> argparse.ArgumentParser:
     video.add_argument("--out", default="episode.mp4")
     video.add_argument("--max-steps", type=int, default=None, help="stop the episode after this many steps")
     video.set_defaults(run=_video)
+    for name, text in (
+            ("eval-perception", "precision/recall, floor error, re-ID and grounding of the perception families"),
+            ("train-perception", "train the learned detector, crop and text encoders from simulator frames")):
+        sub.add_parser(name, help=f"{text} (see comatrack {name} --help)")
+
     report = sub.add_parser("report", help="one Markdown table from the summary.json of bench runs")
     report.add_argument("runs", nargs="+", help="bench output folders")
     report.set_defaults(run=_report)
     return parser
 
 
+DELEGATED = {"eval-perception": "comatrack.learning.perception_eval",
+             "train-perception": "comatrack.learning.perception_training"}
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in DELEGATED:  # these parse their own arguments
+        import importlib
+
+        return int(importlib.import_module(DELEGATED[argv[0]]).main(argv[1:]) or 0)
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)

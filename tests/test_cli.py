@@ -64,3 +64,9 @@ def test_resume_ignores_records_of_other_episodes_or_policies(tmp_path, episodes
     assert main(base + ["--policy", "gt-servo"]) == 0  # another policy: its own records
     assert json.loads((out / "summary.json").read_text())["policy"] == "gt-servo"
     assert all(json.loads(l)["policy"] == "gt-servo" for l in (out / "episodes.jsonl").read_text().splitlines())
+
+
+def test_perception_commands_take_their_own_arguments():
+    with pytest.raises(SystemExit) as exit_info:
+        main(["eval-perception", "--help"])
+    assert exit_info.value.code == 0

@@ -11,7 +11,7 @@ from comatrack.contract import Detection, MemoryOutput, OpponentBelief, TargetBe
 from comatrack.memory.config import NoneMemoryConfig
 from comatrack.memory.frames import Frame
 from comatrack.memory.selection import bearing
-from comatrack.registry import register
+from comatrack.registry import make_config, register
 
 
 @register("memory", "none")
@@ -22,8 +22,7 @@ class NoneMemory:
     which is re-expressed in the current robot frame with the odometry pose."""
 
     def __init__(self, config: NoneMemoryConfig | None = None, **overrides: Any) -> None:
-        base = config if config is not None else NoneMemoryConfig()
-        self.config = NoneMemoryConfig(**{**base.__dict__, **overrides}) if overrides else base
+        self.config = make_config(NoneMemoryConfig, config, overrides)
         self.reset()
 
     def reset(self, selection: str | None = None) -> None:

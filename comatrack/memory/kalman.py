@@ -15,7 +15,7 @@ from comatrack.memory.frames import Frame
 from comatrack.memory.selection import TargetSelector
 from comatrack.memory.track import Track
 from comatrack.memory.tracker import Measurements, MultiObjectTracker
-from comatrack.registry import register
+from comatrack.registry import make_config, register
 
 
 @dataclass(frozen=True)
@@ -85,8 +85,7 @@ class KalmanMemory:
     """
 
     def __init__(self, config: KalmanMemoryConfig | None = None, **overrides: Any) -> None:
-        base = config if config is not None else KalmanMemoryConfig()
-        self.config = KalmanMemoryConfig(**{**base.__dict__, **overrides}) if overrides else base
+        self.config = make_config(KalmanMemoryConfig, config, overrides)
         self.people = MultiObjectTracker(self.config, "person")
         self.robots = MultiObjectTracker(self.config, "robot")
         self.selector = TargetSelector(self.config)

@@ -2,35 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import fields, replace
-from typing import Any, TypeVar
-
 import numpy as np
 
 from comatrack.contract import VIEWS, Observation
-
-C = TypeVar("C")
+from comatrack.registry import make_config  # noqa: F401  (re-exported for the stages)
 
 
 class PerceptionInputError(ValueError):
     """Raised when an observation cannot be perceived (missing view, wrong image shape, ...)."""
-
-
-def make_config(config_type: type[C], config: C | None, overrides: dict[str, Any]) -> C:
-    """``config`` (or the default ``config_type()``) with keyword ``overrides`` applied.
-
-    Unknown override names raise ``ValueError`` naming them; value checks run in the config's
-    ``__post_init__``.
-    """
-    base = config if config is not None else config_type()
-    if not isinstance(base, config_type):
-        raise ValueError(f"config must be a {config_type.__name__}, got {type(base).__name__}")
-    valid = {f.name for f in fields(config_type)}  # type: ignore[arg-type]
-    unknown = sorted(set(overrides) - valid)
-    if unknown:
-        raise ValueError(f"unknown {config_type.__name__} parameter(s) {', '.join(unknown)}; "
-                         f"valid: {', '.join(sorted(valid))}")
-    return replace(base, **overrides) if overrides else base  # type: ignore[type-var]
 
 
 def require(condition: bool, name: str, message: str) -> None:
