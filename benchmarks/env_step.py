@@ -5,6 +5,8 @@
 
 (a) times ``TrackEnv.step`` with the four views at the default resolution and, in the same run on the
 same world, the bare ``getCameraImage`` (+ front mask) and ``rayTestBatch`` calls those sensors make.
+(b) times ``TrackEnv.step`` alone with ``sensors="none"`` while the expert drives (its planning is the
+policy's cost, not the env's). Pin one core for the "one core" figures: ``taskset -c 0 python ...``.
 """
 
 from __future__ import annotations
@@ -56,19 +58,21 @@ def rendered_ratio(episode, steps: int) -> tuple[float, float, float]:
 
 
 def state_only(episode, steps: int) -> float:
+    """Steps/s of ``env.step`` alone in state-only mode, driven by the expert (its time not counted)."""
     env = TrackEnv(suite=episode.suite, split=episode.split, episodes=[episode], sensors="none",
                    metric_source="analytic")
     env.reset(seed=0)
-    rng = np.random.default_rng(0)
-    actions = rng.uniform(-0.3, 0.3, (steps, 3)) + [0.4, 0.0, 0.0]
+    expert = env.expert()
     elapsed, done = 0.0, 0
     while done < steps:
+        action = expert.act().action
         t0 = time.perf_counter()
-        _, _, terminated, truncated, _ = env.step(actions[done])
+        _, _, terminated, truncated, _ = env.step(action)
         elapsed += time.perf_counter() - t0
         done += 1
         if terminated or truncated:
             env.reset(seed=done)
+            expert.reset()
     env.close()
     return steps / elapsed
 

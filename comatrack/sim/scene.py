@@ -103,23 +103,22 @@ class Scene:
         return float(self.clearances(np.asarray(xy, dtype=float)[None])[0])
 
     def is_clear(self, xy: np.ndarray, radius: float) -> bool:
-        """Whether a disc of ``radius`` (m) at ``xy`` touches no block; the grid answers when it can
-        (its cell-centre clearance is within half a cell diagonal of the exact one), else exact geometry."""
+        """Whether a disc of ``radius`` (m) at ``xy`` touches no block."""
+        return self.touching(xy, radius) is None
+
+    def touching(self, xy: np.ndarray, radius: float) -> int | None:
+        """Index of a block a disc of ``radius`` (m) at ``xy`` overlaps (the nearest), or ``None``.
+
+        The grid answers when it can (its cell-centre clearance is within half a cell diagonal of the
+        exact distance); otherwise the exact box distances decide."""
         col, row = int(xy[0] / GRID_RESOLUTION), int(xy[1] / GRID_RESOLUTION)
         if 0 <= row < self.clearance.shape[0] and 0 <= col < self.clearance.shape[1]:
-            grid = self.clearance[row, col]
-            if grid > radius + 0.1:
-                return True
-            if grid < radius - 0.1:
-                return False
-        return self.clearance_at(xy) > radius
-
-    def nearest_block(self, xy: np.ndarray) -> tuple[int, float]:
-        """Index of the block nearest to ``xy`` and its distance (m)."""
+            if self.clearance[row, col] > radius + 0.1:
+                return None
         d = np.abs(np.asarray(xy, dtype=float) - self._centers) - self._halves
-        exact = np.linalg.norm(np.maximum(d, 0.0), axis=1) + np.minimum(d.max(axis=1), 0.0)
+        exact = np.sqrt((np.maximum(d, 0.0) ** 2).sum(axis=1)) + np.minimum(d.max(axis=1), 0.0)
         index = int(np.argmin(exact))
-        return index, float(exact[index])
+        return index if exact[index] <= radius else None
 
     def clearances(self, points: np.ndarray) -> np.ndarray:
         """Exact distances (N,) from points (N, 2) to the nearest block (m); negative inside one."""

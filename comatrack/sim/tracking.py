@@ -162,9 +162,9 @@ class TrackingSim:
         for name, other in self.robots.items():
             if name != me and math.hypot(other.pose[0] - x, other.pose[1] - y) < radius + other.radius:
                 return "robot"
-        if self.scene.is_clear(xy, radius):
+        index = self.scene.touching(xy, radius)
+        if index is None:
             return None
-        index, _ = self.scene.nearest_block(xy)
         return "wall" if self.scene.blocks[index].kind == "wall" else "furniture"
 
     def _advance_odometry(self, name: str, before: np.ndarray, after: np.ndarray) -> None:
