@@ -16,7 +16,7 @@ import numpy as np
 from comatrack.contract import Detection, Observation
 from comatrack.registry import register
 
-from .common import PerceptionInputError, l2_normalise, make_config, require
+from .common import PerceptionInputError, detection_image, l2_normalise, make_config, require
 from .language import COLOUR_RGB, SKIN_TONES
 
 REGIONS: dict[str, tuple[float, float, float, float]] = {
@@ -184,11 +184,6 @@ class HSVEmbedder:
         """Detections with ``embedding`` set from their own view's image."""
         out = []
         for det in detections:
-            image = observation.images.get(det.view)
-            if image is None:
-                raise PerceptionInputError(f"no image for view {det.view!r} to embed a detection from")
-            image = np.asarray(image)
-            if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-                raise PerceptionInputError(f"image {det.view!r} must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
+            image = detection_image(observation, det.view)
             out.append(replace(det, embedding=self.embed_box(image, det.box), extra={**det.extra, "embedder": "hsv"}))
         return out

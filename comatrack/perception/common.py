@@ -82,3 +82,14 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
     union = area_a[:, None] + area_b[None, :] - inter
     return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
+def detection_image(observation: Observation, view: str) -> np.ndarray:
+    """The (H, W, 3) uint8 image of ``view`` a detection came from; raises :class:`PerceptionInputError`."""
+    image = observation.images.get(view)
+    if image is None:
+        raise PerceptionInputError(f"no image for view {view!r} to embed a detection from")
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise PerceptionInputError(f"image {view!r} must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
+    return image

@@ -19,7 +19,8 @@ import torch
 from comatrack.contract import VIEWS, Detection, Observation
 from comatrack.registry import register
 
-from .common import PerceptionInputError, check_cameras, check_images, clean_lidar, make_config, require
+from .common import (PerceptionInputError, check_cameras, check_images, clean_lidar, detection_image, make_config,
+                     require)
 from .language import parse_instruction
 from .networks import CLASSES, CropEncoder, DetectorNet, TextEncoder, Vocabulary, crop_batch, decode
 from .projection import NOMINAL_HEIGHT, LidarRefiner, fuse_views, locate
@@ -136,13 +137,7 @@ class CNNEmbedder:
             return []
         images = []
         for det in detections:
-            image = observation.images.get(det.view)
-            if image is None:
-                raise PerceptionInputError(f"no image for view {det.view!r} to embed a detection from")
-            image = np.asarray(image)
-            if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-                raise PerceptionInputError(f"image {det.view!r} must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
-            images.append(image)
+            images.append(detection_image(observation, det.view))
         with torch.inference_mode():
             emb = self.models.crop(crop_batch(images, [d.box for d in detections])).numpy()
         return [replace(det, embedding=e, extra={**det.extra, "embedder": "cnn"}) for det, e in zip(detections, emb)]

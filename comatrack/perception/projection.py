@@ -183,9 +183,9 @@ def locate(camera: CameraInfo, box: np.ndarray, lidar: tuple[np.ndarray, np.ndar
     return refiner.refine(xy, cov, box_bearings(camera, box), *lidar)
 
 
-def cylinder_box(camera: CameraInfo, xy: np.ndarray, radius: float, z0: float, z1: float) -> np.ndarray | None:
-    """Pixel box (4,) of a vertical cylinder at floor point ``xy`` (m) between heights ``z0``..``z1``,
-    clipped to the image; ``None`` when it is behind the camera or outside the image."""
+def cylinder_silhouette(camera: CameraInfo, xy: np.ndarray, radius: float, z0: float, z1: float) -> np.ndarray | None:
+    """Pixels (4, 2) of the corners of a vertical cylinder's silhouette at floor point ``xy`` (m) between
+    heights ``z0``..``z1`` (not clipped); ``None`` when it is behind the camera."""
     centre = np.asarray(xy, dtype=float)
     d = centre - camera.position[:2]
     dist = float(np.linalg.norm(d))
@@ -194,7 +194,14 @@ def cylinder_box(camera: CameraInfo, xy: np.ndarray, radius: float, z0: float, z
     n = np.array([-d[1], d[0]]) / dist * radius
     pts = np.array([[*(centre + n), z0], [*(centre - n), z0], [*(centre + n), z1], [*(centre - n), z1]])
     uv, depth = camera.project(pts)
-    if np.any(depth < 0.1):
+    return None if np.any(depth < 0.1) else uv
+
+
+def cylinder_box(camera: CameraInfo, xy: np.ndarray, radius: float, z0: float, z1: float) -> np.ndarray | None:
+    """Pixel box (4,) of a vertical cylinder at floor point ``xy`` (m) between heights ``z0``..``z1``,
+    clipped to the image; ``None`` when it is behind the camera or outside the image."""
+    uv = cylinder_silhouette(camera, xy, radius, z0, z1)
+    if uv is None:
         return None
     x0, y0 = np.clip(uv.min(axis=0), 0, [camera.width, camera.height])
     x1, y1 = np.clip(uv.max(axis=0), 0, [camera.width, camera.height])

@@ -17,6 +17,7 @@ import numpy as np
 from comatrack.contract import SEG_PERSON_BASE, SEG_ROBOT_BASE, VIEWS, CameraInfo, Observation
 
 from .language import COLOUR_RGB, SKIN_RGB
+from .projection import cylinder_silhouette
 
 LEGS_TOP, TORSO_TOP, HEAD_RADIUS = 0.47, 0.80, 0.095
 """Body proportions as fractions of the person's height."""
@@ -85,15 +86,8 @@ def _rgb(colour: str, shade: float = 1.0) -> tuple[int, int, int]:
 
 def _silhouette(camera: CameraInfo, x: float, y: float, radius: float, z0: float, z1: float):
     """Pixel rectangle (u0, v0, u1, v1) of a vertical cylinder section, or None if behind the camera."""
-    centre = np.array([x, y])
-    d = centre - camera.position[:2]
-    dist = float(np.linalg.norm(d))
-    if dist < 1e-6:
-        return None
-    n = np.array([-d[1], d[0]]) / dist * radius
-    pts = np.array([[*(centre + n), z0], [*(centre - n), z0], [*(centre + n), z1], [*(centre - n), z1]])
-    uv, depth = camera.project(pts)
-    if np.any(depth < 0.1):
+    uv = cylinder_silhouette(camera, np.array([x, y]), radius, z0, z1)
+    if uv is None:
         return None
     uv = np.clip(uv, -2000, 2000)
     return uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()
