@@ -16,7 +16,7 @@ import numpy as np
 from comatrack.contract import Detection, Observation
 from comatrack.registry import register
 
-from .common import PerceptionInputError, detection_image, l2_normalise, make_config, require
+from .common import detection_image, l2_normalise, make_config, require
 from .language import COLOUR_RGB, SKIN_TONES
 
 REGIONS: dict[str, tuple[float, float, float, float]] = {

@@ -19,8 +19,7 @@ import torch
 from comatrack.contract import VIEWS, Detection, Observation
 from comatrack.registry import register
 
-from .common import (PerceptionInputError, check_cameras, check_images, clean_lidar, detection_image, make_config,
-                     require)
+from .common import check_cameras, check_images, clean_lidar, detection_image, make_config, require
 from .language import parse_instruction
 from .networks import CLASSES, CropEncoder, DetectorNet, TextEncoder, Vocabulary, crop_batch, decode
 from .projection import NOMINAL_HEIGHT, LidarRefiner, fuse_views, locate

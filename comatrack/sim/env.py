@@ -20,12 +20,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from comatrack.contract import VIEWS
 from comatrack.sim.episodes import SPLITS, SUITES, Episode, load_episodes, packaged_episodes
 from comatrack.sim.expert import Expert, ExpertConfig
 from comatrack.sim.metrics import OutcomeTracker
 from comatrack.sim.opponents import RandomOpponent, StaticOpponent
-from comatrack.sim.rewards import OPPONENT_REWARD, TRACKER_REWARD, RewardTracker
+from comatrack.sim.rewards import TRACKER_REWARD, RewardTracker
 from comatrack.sim.tracking import OPPONENT, TRACKER, SimConfig, TrackingSim
 
 TEXT_CHARSET = string.ascii_letters + string.digits + " ,.;:'!?-()"
