@@ -6,6 +6,7 @@ about how it is tracked: this package imports no perception, memory or planning 
 
 import gymnasium
 
+from comatrack.sim.duel import DuelEnv
 from comatrack.sim.env import TrackEnv
 from comatrack.sim.episodes import Episode, load_episodes, save_episodes
 from comatrack.sim.tracking import SimConfig, TrackingSim
@@ -13,4 +14,4 @@ from comatrack.sim.tracking import SimConfig, TrackingSim
 if "comatrack/Track-v0" not in gymnasium.registry:
     gymnasium.register(id="comatrack/Track-v0", entry_point="comatrack.sim.env:TrackEnv")
 
-__all__ = ["TrackEnv", "TrackingSim", "SimConfig", "Episode", "load_episodes", "save_episodes"]
+__all__ = ["TrackEnv", "DuelEnv", "TrackingSim", "SimConfig", "Episode", "load_episodes", "save_episodes"]
