@@ -137,8 +137,9 @@ class Scene:
         self._halves = np.array([b.half_extents for b in self.blocks], dtype=float)
 
 
-def _split(total_rooms: int, rng: np.random.Generator, params: SceneParams) -> list[float]:
-    return [float(rng.uniform(*params.room_size)) for _ in range(total_rooms)]
+def _room_sizes(count: int, rng: np.random.Generator, params: SceneParams) -> list[float]:
+    """Widths (or depths) of ``count`` rooms side by side (m)."""
+    return [float(rng.uniform(*params.room_size)) for _ in range(count)]
 
 
 def generate_scene(seed: int, params: SceneParams | None = None) -> Scene:
@@ -148,8 +149,8 @@ def generate_scene(seed: int, params: SceneParams | None = None) -> Scene:
     rng = np.random.default_rng([int(seed), 0x5CE4E])
     nx = int(rng.integers(params.rooms_x[0], params.rooms_x[1] + 1))
     ny = int(rng.integers(params.rooms_y[0], params.rooms_y[1] + 1))
-    widths = _split(nx, rng, params)
-    heights = _split(ny, rng, params)
+    widths = _room_sizes(nx, rng, params)
+    heights = _room_sizes(ny, rng, params)
     corridor_row = -1
     if ny >= 2 and rng.random() < params.corridor_probability:
         corridor_row = int(rng.integers(ny))
@@ -199,12 +200,15 @@ def generate_scene(seed: int, params: SceneParams | None = None) -> Scene:
         in_corridor = j == corridor_row and j2 == corridor_row
         if in_corridor:
             continue  # the corridor row is one open space
-        if i2 == i + 1:  # vertical wall at x = xs[i+1] spanning row j
-            x, lo, hi = xs[i + 1], ys[j], ys[j + 1]
-            segment = lambda a, b, n: wall(n, x - t, a, x + t, b)  # noqa: E731
-        else:  # horizontal wall at y = ys[j+1] spanning column i
-            x, lo, hi = ys[j + 1], xs[i], xs[i + 1]
-            segment = lambda a, b, n: wall(n, a, x - t, b, x + t)  # noqa: E731
+        vertical = i2 == i + 1  # a wall at x = xs[i+1] across row j, else at y = ys[j+1] across column i
+        at, lo, hi = (xs[i + 1], ys[j], ys[j + 1]) if vertical else (ys[j + 1], xs[i], xs[i + 1])
+
+        def segment(a: float, b: float, name: str) -> None:
+            if vertical:
+                wall(name, at - t, a, at + t, b)
+            else:
+                wall(name, a, at - t, b, at + t)
+
         name = f"wall_{i}_{j}_{i2}_{j2}"
         if k in doors:
             width = float(rng.uniform(*params.door_width))
@@ -212,7 +216,7 @@ def generate_scene(seed: int, params: SceneParams | None = None) -> Scene:
             segment(lo, start, name + "_a")
             segment(start + width, hi, name + "_b")
             mid = start + width / 2
-            door_zones.append((x, mid) if i2 == i + 1 else (mid, x))
+            door_zones.append((at, mid) if vertical else (mid, at))
         else:
             segment(lo, hi, name)
 

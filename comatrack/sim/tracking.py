@@ -13,7 +13,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from comatrack.contract import CONTROL_DT, SEG_BACKGROUND, VIEWS
+from comatrack.contract import CONTROL_DT, VIEWS
 from comatrack.geometry import relative_pose, rotation, world_to_body, wrap_angle
 from comatrack.sim.episodes import Episode, PersonSpec
 from comatrack.sim.metrics import StepRecord
@@ -317,4 +317,4 @@ class TrackingSim:
         self.world.close()
 
 
-__all__ = ["TrackingSim", "SimConfig", "TRACKER", "OPPONENT", "SEG_BACKGROUND"]
+__all__ = ["TrackingSim", "SimConfig", "TRACKER", "OPPONENT"]
