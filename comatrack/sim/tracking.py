@@ -255,22 +255,31 @@ class TrackingSim:
         return self._analytic_fraction(robot)
 
     def _analytic_fraction(self, robot: str) -> float:
-        target = self.target
-        pose = self.robots[robot].pose
-        cam = self.cameras["front"]
-        local = world_to_body(target.position, pose)
-        if local[0] <= 0.1:
+        """The target's silhouette box in the front image (a cylinder 1.2x its radius wide), times a fill
+        factor of 0.55 and the share of four rays (feet to head) that reach it unblocked."""
+        target, pose = self.target, self.robots[robot].pose
+        cam = self.cameras["front"]  # at the robot's centre, looking along its x axis (see sensors.py)
+        f, cx, cy = cam.intrinsics[0, 0], cam.intrinsics[0, 2], cam.intrinsics[1, 2]
+        mount = float(cam.position[2])
+        c, s_ = math.cos(pose[2]), math.sin(pose[2])
+        dx, dy = target.position[0] - pose[0], target.position[1] - pose[1]
+        ahead, left = c * dx + s_ * dy, -s_ * dx + c * dy
+        if ahead <= 0.1:
             return 0.0
+        half = target.radius * 1.2 / math.hypot(ahead, left)
+        forwards = (ahead - left * half, ahead + left * half)  # the silhouette's two edges, each (ahead, left)
+        lefts = (left + ahead * half, left - ahead * half)
+        if min(forwards) <= 0.05:
+            return 0.0
+        us = [cx - f * lf / fw for fw, lf in zip(forwards, lefts)]
         height = target.appearance.height
-        side = np.array([-local[1], local[0]]) / np.linalg.norm(local) * target.radius * 1.2
-        corners = [np.r_[local + s * side, z] for s in (-1, 1) for z in (0.0, height)]
-        uv, _ = cam.project(np.array(corners))
-        u0, u1 = np.clip([uv[:, 0].min(), uv[:, 0].max()], 0, cam.width)
-        v0, v1 = np.clip([uv[:, 1].min(), uv[:, 1].max()], 0, cam.height)
+        vs = [cy + f * (mount - z) / fw for fw in forwards for z in (0.0, height)]
+        u0, u1 = max(min(us), 0.0), min(max(us), cam.width)
+        v0, v1 = max(min(vs), 0.0), min(max(vs), cam.height)
         area = max(u1 - u0, 0.0) * max(v1 - v0, 0.0) / (cam.width * cam.height) * 0.55
         if area <= 0:
             return 0.0
-        eye = np.array([pose[0], pose[1], cam.position[2]])
+        eye = np.array([pose[0], pose[1], mount])
         heights = np.linspace(0.15, height - 0.1, 4)
         ends = np.column_stack([np.repeat(target.position[None], len(heights), 0), heights])
         _, hits = self.world.ray_cast(np.repeat(eye[None], len(heights), 0), ends + (ends - eye) * 0.05)
