@@ -330,6 +330,8 @@ class ClassicalDetector:
         """Robot-sized box and the Lab distance between its mean colour and the band just above it."""
         c = self.config
         body = cue.box(centre, 0.3, 0.0, c.robot_height)
+        if body is None:  # the robot-sized box falls outside this view
+            return None, None
         radius = 0.1 if cue.box(centre, 0.1, 0.1, c.robot_height) is not None else c.box_radius  # seam: edges
         inside = cue.mean_lab(cue.box(centre, radius, 0.1, c.robot_height - 0.05))  # central columns
         over = cue.mean_lab(cue.box(centre, radius, c.robot_height + 0.1, c.robot_height + 0.35))
