@@ -121,7 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
     video.set_defaults(run=_video)
     for name, text in (
             ("eval-perception", "precision/recall, floor error, re-ID and grounding of the perception families"),
-            ("train-perception", "train the learned detector, crop and text encoders from simulator frames")):
+            ("train-perception", "train the learned detector, crop and text encoders from simulator frames"),
+            ("collect", "record expert-labelled proposer data through the real perception and memory"),
+            ("train", "train sft: fine-tune the flow proposer on collected data")):
         sub.add_parser(name, help=f"{text} (see comatrack {name} --help)")
 
     report = sub.add_parser("report", help="one Markdown table from the summary.json of bench runs")
@@ -131,7 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 DELEGATED = {"eval-perception": "comatrack.learning.perception_eval",
-             "train-perception": "comatrack.learning.perception_training"}
+             "train-perception": "comatrack.learning.perception_training",
+             "collect": "comatrack.learning.collect", "train": "comatrack.learning.sft"}
 
 
 def main(argv: list[str] | None = None) -> int:
