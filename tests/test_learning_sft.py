@@ -1,0 +1,145 @@
+"""Expert data collection, SFT of the flow proposer (resume, bad checkpoints) and the shipped default."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from comatrack.cli import main as cli_main
+from comatrack.contract import N_WAYPOINTS
+from comatrack.learning.collect import CollectArgs, collect, load_dataset
+from comatrack.learning.sft import SFTArgs, load_state, log_path, state_path, train
+from comatrack.planning.condition import ConditionConfig, condition_dim
+from comatrack.planning.flow_model import FlowModelConfig, FlowWaypointModel, load_checkpoint, save_checkpoint
+from comatrack.planning.flow_proposer import FlowProposer, FlowProposerConfig
+from comatrack.policy import TrackingPolicy
+
+D = condition_dim(ConditionConfig())
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("flow-data")
+    manifest = collect(CollectArgs(out=str(out), suite="stt", split="train", episodes=1, max_steps=12,
+                                   shard_size=5, quiet=True))
+    return out, manifest
+
+
+def test_collect_writes_shards_and_manifest_without_pickle(dataset):
+    out, manifest = dataset
+    on_disk = json.loads((out / "manifest.json").read_text())
+    assert on_disk == json.loads(json.dumps(manifest))
+    assert on_disk["suites"] == ["stt"] and on_disk["split"] == "train" and on_disk["seed"] == 0
+    assert on_disk["condition"] == {"window": 8, "lidar_bins": 36, "max_steps_since_seen": 30}
+    assert on_disk["steps"] == 12 and on_disk["samples"] + on_disk["skipped"] == 12
+    assert on_disk["samples"] >= 8, "the target stands in front of the robot: most steps have a belief"
+    assert [s["name"] for s in on_disk["shards"]][:2] == ["shard_00000.npz", "shard_00001.npz"]
+    assert all(s["samples"] <= 5 for s in on_disk["shards"])
+    for shard in on_disk["shards"]:
+        with np.load(out / shard["name"], allow_pickle=False) as data:
+            assert data["conditions"].dtype == np.float32 and data["conditions"].shape == (shard["samples"], D)
+            assert data["waypoints"].shape == (shard["samples"], N_WAYPOINTS, 3)
+            assert not data["policy_drove"].any()
+    conditions, waypoints, _ = load_dataset(out)
+    assert conditions.shape == (on_disk["samples"], D) and np.all(np.isfinite(conditions))
+    # the expert follows a target ahead: its label moves the robot forward
+    assert np.median(waypoints[:, -1, 0]) > 0.0
+
+
+def test_collect_is_deterministic_and_dagger_drives(dataset, tmp_path):
+    out, _ = dataset
+    again = collect(CollectArgs(out=str(tmp_path / "again"), suite="stt", split="train", episodes=1, max_steps=12,
+                                shard_size=5, quiet=True))
+    a, _, _ = load_dataset(out)
+    b, _, _ = load_dataset(tmp_path / "again")
+    assert again["samples"] == len(a) and np.array_equal(a, b)
+    dagger = collect(CollectArgs(out=str(tmp_path / "dagger"), suite="stt", split="train", episodes=1, max_steps=6,
+                                 dagger_policy="classical", beta=1.0, quiet=True))
+    assert dagger["policy_steps"] == 6 and dagger["dagger_policy"] == "classical"
+    with np.load(tmp_path / "dagger" / "shard_00000.npz", allow_pickle=False) as data:
+        assert data["policy_drove"].all()
+
+
+def test_load_dataset_rejects_a_shard_that_disagrees_with_the_manifest(dataset, tmp_path):
+    out, manifest = dataset
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for shard in manifest["shards"]:
+        (bad / shard["name"]).write_bytes((out / shard["name"]).read_bytes())
+    broken = dict(manifest, shards=[dict(manifest["shards"][0], samples=99)] + manifest["shards"][1:])
+    (bad / "manifest.json").write_text(json.dumps(broken))
+    with pytest.raises(ValueError, match="manifest says 99"):
+        load_dataset(bad)
+
+
+def _args(data, out, **kw):
+    return SFTArgs(data=[str(data)], out=str(out), epochs=3, batch=4, hidden=16, depth=2, threads=1, quiet=True,
+                   **kw)
+
+
+def test_resumed_training_ends_with_the_same_weights(dataset, tmp_path):
+    data, _ = dataset
+    whole = train(_args(data, tmp_path / "whole" / "flow.pt"))
+    first = train(_args(data, tmp_path / "split" / "flow.pt", stop_after=1))
+    assert first["epoch"] == 1 and load_state(state_path(tmp_path / "split" / "flow.pt"))["epoch"] == 1
+    resumed = train(_args(data, tmp_path / "split" / "flow.pt", resume=True))
+    assert resumed["epoch"] == 3 and resumed["losses"] == whole["losses"]
+    a, _ = load_checkpoint(tmp_path / "whole" / "flow.pt")
+    b, condition = load_checkpoint(tmp_path / "split" / "flow.pt")
+    assert condition == ConditionConfig()
+    for key, value in a.state_dict().items():
+        assert torch.equal(value, b.state_dict()[key]), key
+    rows = log_path(tmp_path / "split" / "flow.pt").read_text().splitlines()
+    assert rows[0] == "epoch,steps,loss,lr,seconds" and [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"]
+    # a fresh run (no --resume) with another seed starts over and differs
+    other = train(_args(data, tmp_path / "other" / "flow.pt", seed=1))
+    assert other["losses"] != whole["losses"]
+
+
+def test_corrupt_or_mismatched_checkpoints_give_clear_errors(dataset, tmp_path):
+    data, _ = dataset
+    out = tmp_path / "flow.pt"
+    train(_args(data, out, stop_after=1))
+    with pytest.raises(ValueError, match=r"lr \(checkpoint 0.001, now 0.01\)"):
+        train(_args(data, out, resume=True, lr=0.01))
+    with pytest.raises(ValueError, match="is not a comatrack.flow_waypoints/1 checkpoint"):
+        FlowProposer(FlowProposerConfig(checkpoint=str(state_path(out))))  # the resume state is no proposer
+    raw = state_path(out).read_bytes()
+    state_path(out).write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(ValueError, match="corrupt or truncated"):
+        train(_args(data, out, resume=True))
+    wrong = FlowWaypointModel(FlowModelConfig(cond_dim=D - 36 + 12, hidden=8, depth=1))
+    save_checkpoint(wrong, tmp_path / "wrong.pt")  # no condition layout stored: the default one is assumed
+    with pytest.raises(ValueError, match="condition layout gives 124 features, model expects 100"):
+        FlowProposer(FlowProposerConfig(checkpoint=str(tmp_path / "wrong.pt")))
+    assert cli_main(["train", "sft", "--data", str(data), "--out", str(out), "--resume", "--quiet"]) == 2
+
+
+def test_learned_preset_runs_with_the_shipped_checkpoint(stt_episode):
+    from comatrack.sim.env import TrackEnv
+
+    policy = TrackingPolicy("learned")
+    assert Path(policy.proposer.config.checkpoint).name == "flow_default.pt"
+    assert Path(policy.proposer.config.checkpoint).stat().st_size < 3_000_000
+    env = TrackEnv(suite="stt", split="val", episodes=[stt_episode], max_steps=12)
+    obs, info = env.reset(seed=0)
+    expert = env.expert()
+    policy.reset()
+    errors = []
+    for _ in range(12):
+        label = expert.act().waypoints
+        action = policy(obs, info)
+        assert action.shape == (3,) and np.all(np.isfinite(action)) and np.all(np.abs(action) <= 1)
+        debug = policy.last_debug
+        assert debug.safe_stop is None, debug.safe_stop
+        assert debug.proposed.shape == (N_WAYPOINTS, 3)
+        errors.append(float(np.linalg.norm(debug.proposed[-1, :2] - label[-1, :2])))
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    env.close()
+    assert policy.proposer.last_error is None
+    # the SFT proposer imitates the expert: its last waypoint lands near the expert's label
+    assert np.median(errors) < 0.25, errors
