@@ -10,7 +10,7 @@ import numpy as np
 from comatrack.contract import Detection, MemoryOutput, OpponentBelief, TargetBelief
 from comatrack.memory.config import NoneMemoryConfig
 from comatrack.memory.frames import Frame
-from comatrack.memory.selection import bearing
+from comatrack.memory.selection import bearing, grounding_scores
 from comatrack.registry import make_config, register
 
 
@@ -33,9 +33,7 @@ class NoneMemory:
                odometry: np.ndarray) -> MemoryOutput:
         cfg = self.config
         frame = Frame(odometry)
-        scores = np.zeros(len(detections)) if grounding is None else np.asarray(grounding, dtype=float).ravel()
-        if scores.shape != (len(detections),):
-            raise ValueError(f"grounding must have shape ({len(detections)},), got {scores.shape}")
+        scores = grounding_scores(grounding, len(detections))
         placed = [k for k, d in enumerate(detections) if d.floor_xy is not None]
         people = [k for k in placed if detections[k].label != "robot"]
         robots = [k for k in placed if detections[k].label == "robot"]

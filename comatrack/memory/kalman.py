@@ -12,7 +12,7 @@ import numpy as np
 from comatrack.contract import Detection, MemoryOutput, OpponentBelief, TargetBelief
 from comatrack.memory.config import KalmanMemoryConfig
 from comatrack.memory.frames import Frame
-from comatrack.memory.selection import TargetSelector
+from comatrack.memory.selection import TargetSelector, grounding_scores
 from comatrack.memory.track import Track
 from comatrack.memory.tracker import Measurements, MultiObjectTracker
 from comatrack.registry import make_config, register
@@ -117,9 +117,7 @@ class KalmanMemory:
         """One step: detections (N) in the robot frame, grounder scores (N,) (None = all equal), odometry (3,)."""
         cfg = self.config
         frame = Frame(odometry)
-        grounding = np.zeros(len(detections)) if grounding is None else np.asarray(grounding, dtype=float).ravel()
-        if grounding.shape != (len(detections),):
-            raise ValueError(f"grounding must have shape ({len(detections)},), got {grounding.shape}")
+        grounding = grounding_scores(grounding, len(detections))
         dets, scores = fuse_views(detections, grounding, cfg.merge_distance)
         people = [k for k, d in enumerate(dets) if d.label != "robot"]
         robots = [k for k, d in enumerate(dets) if d.label == "robot"]

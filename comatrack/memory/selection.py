@@ -151,3 +151,11 @@ class TargetSelector:
         if rival < cfg.gate_chi2:
             self.confidence *= 1.0 - cfg.ambiguity_penalty * (1.0 - rival / cfg.gate_chi2)
         self.confidence = float(min(1.0, max(0.0, self.confidence)))
+
+
+def grounding_scores(grounding: np.ndarray | Sequence[float] | None, count: int) -> np.ndarray:
+    """The grounder's scores as an (count,) float array; ``None`` means all equal (zeros)."""
+    scores = np.zeros(count) if grounding is None else np.asarray(grounding, dtype=float).ravel()
+    if scores.shape != (count,):
+        raise ValueError(f"grounding must have shape ({count},), got {scores.shape}")
+    return scores
