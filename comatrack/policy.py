@@ -126,9 +126,7 @@ PRESETS: dict[str, PolicyConfig] = {
     "oracle": PolicyConfig(detector=StageSpec("oracle"), embedder=StageSpec("hsv"), grounder=StageSpec("keyword"),
                            memory=StageSpec("kalman"), proposer=StageSpec("pursuit"), safety=StageSpec("mpc")),
     "learned": PolicyConfig(detector=StageSpec("cnn"), embedder=StageSpec("cnn"), grounder=StageSpec("text"),
-                            memory=StageSpec("kalman"), safety=StageSpec("mpc"),
-                            proposer=StageSpec("flow", {"checkpoint": str(Path(__file__).resolve().with_name(
-                                "planning") / "data" / "flow_default.pt")})),
+                            memory=StageSpec("kalman"), proposer=StageSpec("flow"), safety=StageSpec("mpc")),
 }
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
@@ -15,13 +16,17 @@ from comatrack.planning.flow_model import FlowWaypointModel, load_checkpoint
 from comatrack.planning.kinematics import hold_waypoints
 from comatrack.registry import make_config, register
 
+DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parent / "data" / "flow_default.pt")
+"""The shipped SFT checkpoint (see the README for the commands that reproduce it)."""
+
 
 @dataclass(frozen=True)
 class FlowProposerConfig:
     """Parameters of the flow proposer."""
 
-    checkpoint: str | None = None
-    """Path of a :func:`~comatrack.planning.flow_model.save_checkpoint` file (or pass ``model=``)."""
+    checkpoint: str | None = DEFAULT_CHECKPOINT
+    """Path of a :func:`~comatrack.planning.flow_model.save_checkpoint` file (or pass ``model=``); defaults
+    to the shipped checkpoint."""
     n_steps: int = 10
     """Euler steps from noise (t=0) to waypoints (t=1)."""
     seed: int = 0
