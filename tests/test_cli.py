@@ -70,3 +70,17 @@ def test_perception_commands_take_their_own_arguments():
     with pytest.raises(SystemExit) as exit_info:
         main(["eval-perception", "--help"])
     assert exit_info.value.code == 0
+
+
+def test_resume_keeps_records_of_other_overrides_apart(tmp_path):
+    from comatrack.sim.bench import BenchConfig, _done, run_label
+
+    base = BenchConfig(suite="dt", policy="classical")
+    swapped = BenchConfig(suite="dt", policy="classical", overrides=("proposer=flow",))
+    assert run_label(base) != run_label(swapped)
+    assert run_label(BenchConfig(suite="duel-competitive", policy="classical", opponent_policy="expert")) != \
+        run_label(BenchConfig(suite="duel-competitive", policy="classical"))
+    log = tmp_path / "episodes.jsonl"
+    log.write_text(json.dumps({"episode_index": 0, "episode_hash": "abc", "policy": run_label(base)}) + "\n")
+    assert set(_done(log, ["abc"], run_label(base))) == {0}
+    assert _done(log, ["abc"], run_label(swapped)) == {}

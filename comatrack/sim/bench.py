@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import multiprocessing
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -105,12 +106,22 @@ def load_plugins(config: BenchConfig) -> None:
         importlib.import_module(module)
 
 
+def run_label(config: BenchConfig) -> str:
+    """What a record was made by: the policy, its ``--set`` overrides and a non-default opponent.
+
+    A resumed run reuses only records with the same label, so changing a stage never mixes results."""
+    label = config.policy + "".join(f" --set {item}" for item in config.overrides)
+    if config.opponent_policy is not None and config.suite == "duel-competitive":
+        label += f" --opponent-policy {config.opponent_policy}"
+    return label
+
+
 def _init_worker(config: BenchConfig) -> None:
     load_plugins(config)
     env = make_env(config)
     _WORKER["env"] = env
     _WORKER["policy"] = policy_spec(config.policy).factory(env, "tracker", config.overrides)
-    _WORKER["policy_name"] = config.policy
+    _WORKER["policy_name"] = run_label(config)
 
 
 def episode_fingerprint(episode) -> str:
@@ -175,7 +186,7 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
     total = len(probe.episodes) if config.episodes is None else min(config.episodes, len(probe.episodes))
     fingerprints = [episode_fingerprint(probe.episodes[i]) for i in range(total)]
     probe.close()
-    done = _done(log, fingerprints, config.policy)
+    done = _done(log, fingerprints, run_label(config))
     if log.exists() and len(log.read_text().splitlines()) != len(done):
         # records of other episode content or another policy: set the file aside, keep what still holds
         log.replace(log.with_suffix(".jsonl.old"))
@@ -203,6 +214,8 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
             finally:
                 _WORKER.pop("env").close()
         else:
+            # one BLAS/OpenMP thread per worker: workers x threads beyond the cores stalls torch stages
+            os.environ.setdefault("OMP_NUM_THREADS", "1")
             context = multiprocessing.get_context("spawn")
             with context.Pool(config.workers, initializer=_init_worker, initargs=(config,)) as pool:
                 for result in pool.imap_unordered(_worker_run, todo):
@@ -216,7 +229,8 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
 def write_summary(config: BenchConfig, records: list[dict[str, Any]], out: Path) -> dict[str, Any]:
     outcomes = [outcome_from_dict(r) for r in records]
     metrics = summarize(outcomes, [int(r["reference_length"]) for r in records], seed=config.seed)
-    summary = {"suite": config.suite, "split": config.split, "policy": config.policy,
+    summary = {"suite": config.suite, "split": config.split, "policy": config.policy, "label": run_label(config),
+               "overrides": list(config.overrides),
                "opponent_policy": config.opponent_policy or (config.policy if config.suite.startswith("duel") else None),
                **metrics}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -233,6 +247,6 @@ def summary_table(summaries: list[dict[str, Any]]) -> str:
     lines = ["| suite | split | policy | episodes | SR | TR | CR | scene contact | robot contact |",
              "|---|---|---|---:|---|---|---|---:|---:|"]
     for s in summaries:
-        lines.append(f"| {s['suite']} | {s['split']} | {s['policy']} | {s['episodes']} | {cell(s, 'SR')} | "
+        lines.append(f"| {s['suite']} | {s['split']} | {s.get('label', s['policy'])} | {s['episodes']} | {cell(s, 'SR')} | "
                      f"{cell(s, 'TR')} | {cell(s, 'CR')} | {s['scene_contact_rate']:.1f} | {s['robot_contact_rate']:.1f} |")
     return "\n".join(lines) + "\n"
