@@ -1,5 +1,5 @@
-"""The ``comatrack`` command line: ``bench``, ``episodes generate``, ``video``, ``report``,
-``eval-perception`` and ``train-perception``."""
+"""The ``comatrack`` command line: ``bench``, ``ablate``, ``episodes generate``, ``video``, ``report``,
+``eval-perception``, ``train-perception``, ``collect`` and ``train sft``."""
 
 from __future__ import annotations
 
@@ -22,6 +22,17 @@ def _bench(args: argparse.Namespace) -> int:
     summary = run_bench(config, progress=not args.quiet)
     print(summary_table([summary]), end="")
     print(f"SR {summary['SR']:.1f}  TR {summary['TR']:.1f}  CR {summary['CR']:.1f}  (written to {args.out})")
+    return 0
+
+
+def _ablate(args: argparse.Namespace) -> int:
+    from comatrack.ablation import AXES, run_ablation
+
+    values = {axis: [v.strip() for v in getattr(args, axis).split(",") if v.strip()]
+              for axis in AXES if getattr(args, axis)}
+    results = run_ablation(args.suite, values, args.out, split=args.split, episodes=args.episodes,
+                           workers=args.workers, seed=args.seed, progress=not args.quiet)
+    print((Path(args.out) / "ablation.md").read_text() if results else "empty grid", end="")
     return 0
 
 
@@ -100,6 +111,20 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--seed", type=int, default=0, help="bootstrap seed of the confidence intervals")
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
     bench.set_defaults(run=_bench)
+
+    ablate = sub.add_parser("ablate", help="a grid over stages on one suite, as a Markdown table with 95%% CIs")
+    ablate.add_argument("--suite", required=True, help=SUITE_HELP)
+    ablate.add_argument("--split", default="test", choices=["train", "val", "test"])
+    ablate.add_argument("--perception", default="classical,learned",
+                        help="comma-separated perception families: oracle, classical, learned")
+    for axis, default in (("memory", "kalman,none"), ("proposer", "flow,pursuit"), ("safety", "mpc,none")):
+        ablate.add_argument(f"--{axis}", default=default, help=f"comma-separated {axis} stages (default {default})")
+    ablate.add_argument("--episodes", type=int, default=20, help="first N episodes of the split per cell")
+    ablate.add_argument("--workers", type=int, default=1)
+    ablate.add_argument("--out", default="runs/ablate")
+    ablate.add_argument("--seed", type=int, default=0, help="bootstrap seed of the confidence intervals")
+    ablate.add_argument("--quiet", action="store_true")
+    ablate.set_defaults(run=_ablate)
 
     episodes = sub.add_parser("episodes", help="episode files")
     episodes_sub = episodes.add_subparsers(dest="episodes_command", required=True)
