@@ -1,5 +1,8 @@
 """``comatrack ablate``: a grid over pipeline stages on one suite, as a Markdown table with 95 % intervals.
 
+Two designs: the full ``grid`` (every combination) or ``one-at-a-time`` (each family's preset, then one
+stage swapped at a time).
+
 The axes are the perception family (a preset's detector, embedder and grounder: ``oracle``, ``classical``
 or ``learned``), ``memory``, ``proposer`` and ``safety``. Each combination is one ``comatrack bench`` run
 (the family's preset plus ``--set`` overrides for the other three slots) in its own folder under ``out``,
@@ -57,14 +60,33 @@ def grid(values: Mapping[str, Sequence[str]]) -> list[Cell]:
     return cells
 
 
+def one_at_a_time(values: Mapping[str, Sequence[str]]) -> list[Cell]:
+    """Per perception family: its preset, then each other choice of one axis with the rest at the preset.
+
+    Cheaper than :func:`grid` (1 + sum of the extra choices per family instead of their product) and it
+    reads as "what swapping this one stage does"."""
+    cells: list[Cell] = []
+    for base in grid({"perception": values.get("perception", ["classical"])}):
+        cells.append(base)
+        for axis in AXES[1:]:
+            for choice in values.get(axis, []):
+                cell = Cell(**{**base.__dict__, axis: choice})
+                if cell not in cells:
+                    cells.append(cell)
+    return cells
+
+
 def run_ablation(suite: str, values: Mapping[str, Sequence[str]], out: str | Path, split: str = "test",
-                 episodes: int | None = 20, workers: int = 1, seed: int = 0,
+                 episodes: int | None = 20, workers: int = 1, seed: int = 0, design: str = "grid",
                  progress: bool = True) -> list[tuple[Cell, dict[str, Any]]]:
-    """Bench every cell of the grid; returns (cell, summary) pairs and writes ``out/ablation.md``."""
+    """Bench every cell (``design``: ``grid`` or ``one-at-a-time``); returns (cell, summary) pairs and writes
+    ``out/ablation.md``."""
     import comatrack.pipelines  # noqa: F401  (registers the presets with the bench)
     from comatrack.sim.bench import BenchConfig, run_bench
 
-    cells = grid(values)
+    if design not in DESIGNS:
+        raise ValueError(f"unknown ablation design {design!r}; valid: {', '.join(DESIGNS)}")
+    cells = DESIGNS[design](values)
     out = Path(out)
     results = []
     for cell in cells:
@@ -74,6 +96,9 @@ def run_ablation(suite: str, values: Mapping[str, Sequence[str]], out: str | Pat
         results.append((cell, run_bench(config, progress=progress)))
         (out / "ablation.md").write_text(ablation_table(results))
     return results
+
+
+DESIGNS = {"grid": grid, "one-at-a-time": one_at_a_time}
 
 
 def ablation_table(results: Sequence[tuple[Cell, Mapping[str, Any]]]) -> str:

@@ -31,7 +31,7 @@ def _ablate(args: argparse.Namespace) -> int:
     values = {axis: [v.strip() for v in getattr(args, axis).split(",") if v.strip()]
               for axis in AXES if getattr(args, axis)}
     results = run_ablation(args.suite, values, args.out, split=args.split, episodes=args.episodes,
-                           workers=args.workers, seed=args.seed, progress=not args.quiet)
+                           workers=args.workers, seed=args.seed, design=args.design, progress=not args.quiet)
     print((Path(args.out) / "ablation.md").read_text() if results else "empty grid", end="")
     return 0
 
@@ -119,6 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="comma-separated perception families: oracle, classical, learned")
     for axis, default in (("memory", "kalman,none"), ("proposer", "flow,pursuit"), ("safety", "mpc,none")):
         ablate.add_argument(f"--{axis}", default=default, help=f"comma-separated {axis} stages (default {default})")
+    ablate.add_argument("--design", default="grid", choices=["grid", "one-at-a-time"],
+                        help="every combination, or each family's preset with one stage swapped at a time")
     ablate.add_argument("--episodes", type=int, default=20, help="first N episodes of the split per cell")
     ablate.add_argument("--workers", type=int, default=1)
     ablate.add_argument("--out", default="runs/ablate")

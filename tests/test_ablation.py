@@ -49,3 +49,13 @@ def test_table_lists_intervals():
                "TR_ci": [10.0, 70.0], "CR": 0.0, "CR_ci": [0.0, 0.0]}
     table = ablation_table([(Cell("oracle", "kalman", "pursuit", "mpc"), summary)])
     assert "| oracle | kalman | pursuit | mpc | 50.0 [0.0, 100.0] | 40.0 [10.0, 70.0] | 0.0 [0.0, 0.0] |" in table
+
+
+def test_one_at_a_time_swaps_a_single_stage_per_cell():
+    from comatrack.ablation import one_at_a_time
+
+    cells = one_at_a_time({"perception": ["classical"], "memory": ["kalman", "none"], "proposer": ["flow"],
+                           "safety": ["none"]})
+    base = Cell("classical", "kalman", "pursuit", "mpc")
+    assert cells == [base, Cell("classical", "none", "pursuit", "mpc"), Cell("classical", "kalman", "flow", "mpc"),
+                     Cell("classical", "kalman", "pursuit", "none")]
