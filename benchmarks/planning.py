@@ -27,7 +27,7 @@ from comatrack.planning.condition import ConditionConfig, condition_dim
 from comatrack.planning.flow_model import FlowModelConfig, FlowWaypointModel
 from comatrack.planning.flow_proposer import FlowProposer, FlowProposerConfig
 from comatrack.planning.kinematics import rollout
-from comatrack.planning.mpc import Linearization, MPCConfig, MPCSafetyFilter
+from comatrack.planning.mpc import Linearization, MPCConfig, MPCSafetyFilter, QPSolution
 from comatrack.planning.mpc_reference import IpoptReference
 from comatrack.planning.pursuit import PursuitProposer
 
@@ -39,8 +39,39 @@ def room_points(half: float = 5.0, spacing: float = 0.1) -> np.ndarray:
                       np.column_stack([np.full_like(s, -half), s]), np.column_stack([np.full_like(s, half), s])])
 
 
-def episode_problems(rng: np.random.Generator, mpc: MPCSafetyFilter, steps: int) -> tuple[list, list[float], dict]:
-    """Run one closed-loop episode; returns the first-QP instances, certify wall times and source counts."""
+PILLARS = np.array([[1.0, -1.5, 0.3], [-1.0, 2.0, 0.4], [2.5, 1.5, 0.25]])  # furniture: (x, y, radius) m, world
+
+
+def lidar_points(pose: np.ndarray, half: float = 5.0, rays: int = 120, max_range: float = 8.0,
+                 count: int = 24) -> np.ndarray:
+    """Robot-frame points (<= count, 2) of the ``count`` nearest returns of a 360-degree lidar (``rays``
+    rays from angle 0) in the square room with :data:`PILLARS`, chosen as ``TrackingPolicy`` does."""
+    angles = np.arange(rays) * (2 * np.pi / rays)
+    world = pose[2] + angles
+    c, s = np.cos(world), np.sin(world)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tx = np.where(c > 0, (half - pose[0]) / c, np.where(c < 0, (-half - pose[0]) / c, np.inf))
+        ty = np.where(s > 0, (half - pose[1]) / s, np.where(s < 0, (-half - pose[1]) / s, np.inf))
+    ranges = np.minimum(tx, ty)
+    for px, py, pr in PILLARS:  # ray-circle intersections
+        ox, oy = pose[0] - px, pose[1] - py
+        b = ox * c + oy * s
+        disc = b * b - (ox * ox + oy * oy - pr * pr)
+        t = -b - np.sqrt(np.maximum(disc, 0.0))
+        ranges = np.where((disc >= 0) & (t > 0), np.minimum(ranges, t), ranges)
+    hit = ranges < max_range - 1e-3
+    order = np.argsort(ranges[hit])[:count]
+    r, a = ranges[hit][order], angles[hit][order]
+    return np.column_stack([r * np.cos(a), r * np.sin(a)])
+
+
+def episode_problems(rng: np.random.Generator, mpc: MPCSafetyFilter, steps: int, lidar: bool = False,
+                     calls: list | None = None) -> tuple[list, list[float], dict]:
+    """Run one closed-loop episode; returns the first-QP instances, certify wall times and source counts.
+
+    ``lidar``: obstacles as the policy passes them (the 24 nearest returns of a 120-ray lidar in a room
+    with pillars, plus the opponent belief) instead of every wall point within 8 m. ``calls``: each
+    certify call's inputs are appended to it (the first with ``reset=True``)."""
     walls = room_points()
     pose = np.array([-3.0, rng.uniform(-1, 1), 0.0])  # tracker (x, y, theta), world
     velocity = np.zeros(3)
@@ -52,7 +83,7 @@ def episode_problems(rng: np.random.Generator, mpc: MPCSafetyFilter, steps: int)
     proposer = PursuitProposer()
     mpc.reset()
     problems, times, sources = [], [], {}
-    for _ in range(steps):
+    for step in range(steps):
         # world -> robot frame
         R = rotation(pose[2])
         t_rel, o_rel = (target - pose[:2]) @ R, (opp - pose[:2]) @ R
@@ -60,13 +91,18 @@ def episode_problems(rng: np.random.Generator, mpc: MPCSafetyFilter, steps: int)
         t_vel = 1.0 * heading / max(np.linalg.norm(heading), 1e-9)
         belief = TargetBelief(t_rel, t_vel @ R, np.eye(4) * 0.02, True, 0, 1.0)
         opponent = OpponentBelief(o_rel, opp_vel @ R, np.diag([0.01, 0.01, 0.04, 0.04]), True, 0)
-        points = (walls - pose[:2]) @ R
-        points = points[np.linalg.norm(points, axis=1) < 8.0]
+        if lidar:
+            points = lidar_points(pose)
+        else:
+            points = (walls - pose[:2]) @ R
+            points = points[np.linalg.norm(points, axis=1) < 8.0]
         inputs = ProposerInput((belief,), opponent, np.zeros(1), np.zeros(1), 10.0)
         proposal = proposer.propose(inputs)
         obstacles = Obstacles(opponent, points)
         state = RobotState(velocity.copy())
         problems.append(mpc.linearize(proposal, state, obstacles))
+        if calls is not None:
+            calls.append((proposal, state, obstacles, step == 0))
         start = time.perf_counter()
         plan = mpc.certify(proposal, state, obstacles)
         times.append(time.perf_counter() - start)
@@ -115,6 +151,61 @@ def time_solvers(mpc: MPCSafetyFilter, reference: IpoptReference, problems: list
              if ok and sol.status == "solved"]
     return {"osqp": np.array(osqp_t), "ipopt": np.array(ipopt_t), "max_diff": max(diffs, default=float("nan")),
             "agree": agree, "n": len(problems), "solved": len(diffs)}
+
+
+class IpoptQPFilter(MPCSafetyFilter):
+    """The ``mpc`` filter with every QP solved by ipopt instead of OSQP (same SQP, checks and fallbacks),
+    so its ``certify`` is the same problem as the OSQP filter's, solved by the baseline."""
+
+    def __init__(self, config: MPCConfig, reference: IpoptReference) -> None:
+        super().__init__(config)
+        self._reference = reference
+
+    def solve_qp(self, lin: Linearization) -> QPSolution:
+        start = time.perf_counter()
+        u, x, slack, ok = self._reference.solve(lin)
+        return QPSolution(u, x, slack, "solved" if ok else "infeasible (ipopt)", time.perf_counter() - start)
+
+
+def replay_certify(mpc: MPCSafetyFilter, calls: list) -> tuple[np.ndarray, list, list[int]]:
+    """Wall time (s) of each recorded certify call, replayed in order (reset at episode starts), the
+    plans, and the QPs solved per call."""
+    times, plans, qps = [], [], []
+    for proposal, state, obstacles, reset in calls:
+        if reset:
+            mpc.reset()
+        start = time.perf_counter()
+        plans.append(mpc.certify(proposal, state, obstacles))
+        times.append(time.perf_counter() - start)
+        qps.append(int(mpc.last_info.get("iterations", 0)))
+    return np.array(times), plans, qps
+
+
+def policy_like(rng: np.random.Generator, mpc: MPCSafetyFilter, reference: IpoptReference, episodes: int,
+                steps: int) -> dict:
+    """Policy-like instances: closed-loop duel episodes whose obstacles are what ``TrackingPolicy`` passes
+    (the opponent belief and the 24 nearest lidar returns). Times ``certify`` end to end with OSQP and
+    with ipopt as the QP solver on the same recorded calls, and every QP those calls solve (all SQP
+    iterates) with both solvers."""
+    calls: list = []
+    for _ in range(episodes):
+        episode_problems(rng, mpc, steps, lidar=True, calls=calls)
+    qps: list[Linearization] = []
+    solve = mpc.solve_qp
+    mpc.solve_qp = lambda lin: (qps.append(lin), solve(lin))[1]  # record every QP of a replay
+    try:
+        replay_certify(mpc, calls)
+    finally:
+        del mpc.solve_qp
+    ipopt_filter = IpoptQPFilter(mpc.config, reference)
+    osqp_t, osqp_plans, n_qp = replay_certify(mpc, calls)
+    ipopt_t, ipopt_plans, _ = replay_certify(ipopt_filter, calls)
+    same = sum(a.source == b.source for a, b in zip(osqp_plans, ipopt_plans))
+    diff = max((float(np.max(np.abs(a.velocities - b.velocities))) for a, b in zip(osqp_plans, ipopt_plans)
+                if a.source == b.source == "qp"), default=float("nan"))
+    return {"certify_osqp": osqp_t, "certify_ipopt": ipopt_t, "qp": time_solvers(mpc, reference, qps),
+            "qps_per_call": np.array(n_qp), "same_source": same, "plan_diff": diff, "n": len(calls),
+            "points": float(np.mean([len(c[2].points) for c in calls]))}
 
 
 def pct(values: np.ndarray, q: float) -> float:
@@ -179,6 +270,7 @@ def run(episodes: int = 5, steps: int = 100, random: int = 200, repeats: int = 2
             sources[k] = sources.get(k, 0) + v
     closed_loop = time_solvers(mpc, reference, problems)
     adversarial = time_solvers(mpc, reference, random_problems(rng, mpc, random))
+    policy = policy_like(rng, mpc, reference, episodes, steps)
     flow = flow_latency(repeats)
     ct = np.array(certify_times)
     print(f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (compare ratios, not ms)")
@@ -187,12 +279,24 @@ def run(episodes: int = 5, steps: int = 100, random: int = 200, repeats: int = 2
           f"  (plans by source: {sources})")
     report_mpc("closed-loop duel episodes, first QP of each call", closed_loop)
     report_mpc("adversarial random instances", adversarial)
+    co, ci, n_qp = policy["certify_osqp"], policy["certify_ipopt"], policy["qps_per_call"]
+    print(f"  policy-like duel episodes ({policy['n']} certify calls; opponent + {policy['points']:.0f} nearest lidar "
+          f"points on average; QPs per call: mean {n_qp.mean():.2f}, none for {np.mean(n_qp == 0):.0%}, "
+          f"max {n_qp.max()})")
+    print(f"    certify() with OSQP            p50 {pct(co, 50):7.3f} ms   p99 {pct(co, 99):7.3f} ms")
+    print(f"    certify() with ipopt as solver p50 {pct(ci, 50):7.3f} ms   p99 {pct(ci, 99):7.3f} ms   "
+          f"(same plan source {policy['same_source']}/{policy['n']}; max |u_osqp - u_ipopt| "
+          f"{policy['plan_diff']:.1e})")
+    print(f"    ratio ipopt/OSQP: p50 {np.percentile(ci, 50) / np.percentile(co, 50):6.1f}x   "
+          f"p99 {np.percentile(ci, 99) / np.percentile(co, 99):6.1f}x")
+    report_mpc("policy-like duel episodes, every QP solved (all SQP iterates)", policy["qp"])
     print("Flow proposer sampling latency (default net: hidden 256, depth 3; torch threads 1)")
     for (steps_, batch), (p50, p99) in ((k, v) for k, v in flow.items() if k != "propose"):
         print(f"  Euler {steps_:2d} steps, batch {batch:2d}: p50 {p50:6.2f} ms  p99 {p99:6.2f} ms")
     print(f"  FlowProposer.propose (encode + 10 steps, batch 1): p50 {flow['propose'][0]:.2f} ms  "
           f"p99 {flow['propose'][1]:.2f} ms")
-    return {"certify": ct, "closed_loop": closed_loop, "adversarial": adversarial, "flow": flow, "sources": sources}
+    return {"certify": ct, "closed_loop": closed_loop, "adversarial": adversarial, "policy": policy, "flow": flow,
+            "sources": sources}
 
 
 if __name__ == "__main__":

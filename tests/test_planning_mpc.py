@@ -260,3 +260,82 @@ def test_passthrough_filter() -> None:
     assert plan.success and plan.source == "passthrough" and np.allclose(plan.velocities[:, 0], 3.0)
     plan = PassthroughFilter().certify(np.full((5, 3), np.nan), RobotState(np.ones(3)), Obstacles(None, np.zeros((0, 2))))
     assert not plan.success and plan.source == "brake"
+
+
+def test_vectorised_point_selection_matches_per_step_selection() -> None:
+    from comatrack.planning.mpc import select_points, select_points_per_step
+    rng = np.random.default_rng(4)
+    for _ in range(100):
+        n = int(rng.integers(0, 60))
+        points, poses = rng.uniform(-4.0, 4.0, (n, 2)), rng.uniform(-1.0, 1.0, (5, 2))
+        dist = np.linalg.norm(points[None] - poses[:, None], axis=2)
+        chosen = select_points_per_step(points, dist, 4, 3.0, 0.3)
+        for k in range(5):
+            expected = select_points(points, dist[k], 4, 3.0, 0.3) if n else np.zeros(0, int)
+            assert np.array_equal(chosen[k][chosen[k] >= 0], expected)
+
+
+def test_numpy_qp_data_match_the_casadi_model(mpc: MPCSafetyFilter) -> None:
+    rng = np.random.default_rng(6)
+    for _ in range(10):
+        mpc._check_qp_data(rng)  # raises on any difference
+    waypoints, state, obstacles = conflict_instance(rng, 24)
+    lin = mpc.linearize(waypoints, state, obstacles)
+    for ours, theirs in zip(mpc._qp_data_numpy(lin), mpc._qp_data_casadi(lin)):
+        assert np.allclose(ours, theirs, rtol=1e-12, atol=1e-12)
+
+
+def test_clear_proposal_skips_the_qp_with_the_same_answer() -> None:
+    rng = np.random.default_rng(7)
+    fast, slow = MPCSafetyFilter(CFG), MPCSafetyFilter(CFG, skip_clear_qp=False)
+    skipped = 0
+    for i in range(40):
+        waypoints, state, obstacles = conflict_instance(rng, 24)
+        if i % 2:  # half of them clear: the opponent far away, the proposal started from its own first velocity
+            opp = obstacles.opponent
+            obstacles = Obstacles(OpponentBelief(opp.position + 6.0, opp.velocity, opp.covariance, True, 0), obstacles.points)
+            state = RobotState(waypoints_to_velocities(waypoints)[0])
+        fast.reset(), slow.reset()
+        a, b = fast.certify(waypoints, state, obstacles), slow.certify(waypoints, state, obstacles)
+        assert a.success == b.success and a.source == b.source
+        if a.success:
+            assert np.allclose(a.velocities, b.velocities, atol=1e-4)
+        skipped += fast.last_info["iterations"] == 0
+        if fast.last_info["iterations"] == 0:
+            assert np.allclose(a.velocities, waypoints_to_velocities(waypoints)) and slow.last_info["iterations"] == 1
+    assert skipped >= 3
+
+
+def test_proposal_whose_chord_cuts_a_disc_is_not_skipped() -> None:
+    # both poses next to a lidar point clear its keep-out radius, the chord between them does not
+    proposal = rollout(np.tile([2.0, 0.0, 0.0], (5, 1)))  # poses every 0.4 m along x
+    point = np.array([[0.6, 0.3]])  # 0.36 m from the poses at x = 0.4 and 0.8, 0.30 m from the chord
+    dist = np.linalg.norm(proposal[:, :2] - point, axis=1)
+    assert np.all(dist >= ROBOT_RADIUS + CFG.margin + CFG.backoff)
+    mpc = MPCSafetyFilter(CFG)
+    plan = mpc.certify(proposal, RobotState(np.array([2.0, 0.0, 0.0])), Obstacles(None, point))
+    assert mpc.last_info["iterations"] >= 1  # the QP ran and handled the chord
+    if plan.success:
+        assert not np.allclose(plan.velocities, waypoints_to_velocities(proposal), atol=1e-3)
+
+
+def test_closed_loop_without_reset_keeps_clear_of_a_crossing_opponent() -> None:
+    # receding horizon with the warm linearisation: the opponent crosses the robot's path, calls are not reset
+    mpc = MPCSafetyFilter(CFG)
+    pose, velocity = np.zeros(3), np.zeros(3)
+    opp, opp_vel = np.array([2.0, -1.5]), np.array([0.0, 0.8])
+    certified = 0
+    for _ in range(40):
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        rot = np.array([[c, -s], [s, c]])
+        rel = (opp - pose[:2]) @ rot
+        belief = OpponentBelief(rel, opp_vel @ rot, np.eye(4) * 1e-3, True, 0)
+        proposal = rollout(np.tile([1.5, 0.0, 0.0], (5, 1)))
+        plan = mpc.certify(proposal, RobotState(velocity), Obstacles(belief, np.zeros((0, 2))))
+        if plan.success:
+            certified += 1
+            assert np.min(opponent_clearance(plan.velocities, belief, CFG)) >= -CFG.clearance_tolerance
+        velocity = plan.velocities[0]
+        pose = pose + np.array([*(0.1 * rot @ velocity[:2]), 0.1 * velocity[2]])
+        opp = opp + 0.1 * opp_vel
+    assert certified >= 30

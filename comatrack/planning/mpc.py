@@ -104,11 +104,17 @@ class MPCConfig:
     sqp_iterations: int = 5
     """Most QP solves per call, each re-linearised at the last iterate (damped by half after a rollout that
     broke a radius); the certified iterate of least tracking cost is kept."""
+    skip_clear_qp: bool = True
+    """Return a reachable proposal whose whole path clears every keep-out radius by ``backoff`` without
+    solving: it is provably the QP's unique optimum (see :meth:`MPCSafetyFilter._clear_proposal`)."""
+    warm_linearization: bool = True
+    """Start the SQP at the previous certified plan (shifted by ``replan_dt``) when it tracks the proposal
+    better than the proposal projected onto the bounds does (fewer iterations in closed loop)."""
     sqp_tolerance: float = 1e-2
     """Stop iterating when the iterate moves the velocities by less than this (max abs, m/s or rad/s)."""
-    eps_abs: float = 1e-6
-    """OSQP absolute tolerance."""
-    eps_rel: float = 1e-6
+    eps_abs: float = 1e-5
+    """OSQP absolute tolerance (polishing then makes the answer exact when it succeeds)."""
+    eps_rel: float = 1e-5
     """OSQP relative tolerance."""
     max_iter: int = 4000
     """OSQP iteration cap."""
@@ -169,6 +175,16 @@ class QPSolution:
     solve_time: float
     iterations: int = 0
     rho_updates: int = 0
+
+
+class _CallData:
+    """Per-call invariants of the SQP (see :meth:`MPCSafetyFilter._call_data`)."""
+
+    __slots__ = ("u_prop", "x_prop", "v0", "centres", "radii", "active", "points")
+
+    def __init__(self, u_prop, x_prop, v0, centres, radii, active, points) -> None:
+        self.u_prop, self.x_prop, self.v0 = u_prop, x_prop, v0
+        self.centres, self.radii, self.active, self.points = centres, radii, active, points
 
 
 def keepout_function() -> ca.Function:
@@ -274,6 +290,36 @@ def select_points(points: np.ndarray, dist: np.ndarray, count: int, max_range: f
     return order[chosen]
 
 
+def select_points_per_step(points: np.ndarray, dist: np.ndarray, count: int, max_range: float,
+                           separation: float) -> np.ndarray:
+    """:func:`select_points` for every step at once: ``dist`` (H, P) m -> indices (H, count) into
+    ``points`` (P, 2), ``-1`` where a step has fewer eligible points. The same greedy choice (nearest
+    first among the nearest ``8 * count`` within ``max_range``, each at least ``separation`` from those
+    already chosen), in ``count`` vectorised passes."""
+    H, P = dist.shape
+    chosen = np.full((H, count), -1, dtype=int)
+    if P == 0:
+        return chosen
+    d = np.where(dist <= max_range, dist, np.inf)
+    scan = min(8 * count, P)
+    if scan < P:  # only the nearest few are candidates (bounds the work, as select_points does)
+        kth = np.partition(dist, scan - 1, axis=1)[:, scan - 1:scan]
+        d[dist > kth] = np.inf
+    rows = np.arange(H)
+    sep2 = separation * separation
+    for m in range(count):
+        first = np.argmin(d, axis=1)
+        has = np.isfinite(d[rows, first])
+        if not has.any():
+            break
+        chosen[has, m] = first[has]
+        gap = points[None, :, :] - points[first][:, None, :]  # (H, P, 2)
+        near = np.einsum("hpc,hpc->hp", gap, gap) < sep2
+        near[rows, first] = True
+        d[near] = np.inf
+    return chosen
+
+
 def tunnel_aware_anchors(path: np.ndarray, row_step: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
     """Linearisation points (R, 2) of keep-out rows on the reference polyline ``path`` (H+1, 2).
 
@@ -324,6 +370,9 @@ class MPCSafetyFilter:
         H, M = cfg.horizon, cfg.n_obstacle_points
         self.n_rows = H * (1 + M)
         self._row_step = np.repeat(np.arange(1, H + 1), 1 + M)
+        self._row_step.setflags(write=False)
+        self._point_rows = (np.arange(H) * (1 + M))[:, None] + 1 + np.arange(M)[None, :]  # (H, M) keep-out rows
+        self._vmax = np.asarray(cfg.max_speed, float)
         self._build_qp()
         self._previous: CertifiedPlan | None = None
         self.last_info: dict = {}
@@ -398,6 +447,18 @@ class MPCSafetyFilter:
         self._p_diag = 2.0 * np.concatenate([wx, wu, np.full(R, cfg.slack_quadratic)])
         P = sp.diags(self._p_diag, format="csc")
         self._qp_data = self._qp_data_function()
+        n_one = 3 * H  # build order of the entries: dynamics identity, -A_k (k >= 1), -B_k, keep-out rows, ...
+        self._slot_a = np.arange(n_one, n_one + 9 * (H - 1))
+        start_b = n_one + 9 * (H - 1)
+        self._slot_b = np.arange(start_b, start_b + 9 * H)
+        start_n = start_b + 9 * H
+        self._slot_n = (start_n + 3 * np.arange(R)[:, None] + np.arange(2)[None, :]).reshape(-1)
+        template = np.ones(len(self._entry_pos))
+        acc_start = start_n + 3 * R + 3 * H
+        acc = self._acc_values(H)
+        template[acc_start:acc_start + len(acc)] = acc
+        self._values_template = template
+        self._check_qp_data(np.random.default_rng(0))
         self._constant_bounds()
         lin = self._nominal()
         q, A_data, lo, hi = self._parameters(lin)
@@ -460,12 +521,13 @@ class MPCSafetyFilter:
         return ca.Function("qp_data", [theta], [ca.vertcat(*csc, *offsets, *ko_rhs)])
 
     def _parameters(self, lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``q``, A's data (CSC order), ``l``, ``u`` of the QP for one linearisation."""
+        """``q``, A's data (CSC order), ``l``, ``u`` of the QP for one linearisation.
+
+        The per-call numbers are computed in numpy (:meth:`_qp_data_numpy`); the casadi Function built
+        from the model's symbols (:meth:`_qp_data_function`) defines them and is checked against the
+        numpy path when the filter is built (:meth:`_check_qp_data`)."""
         H = self.config.horizon
-        theta = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), lin.anchors.reshape(-1),
-                                lin.centres.reshape(-1), lin.radii, lin.active.astype(float)])
-        out = self._qp_data(theta).full().reshape(-1)  # one output: A data, then d (3H), then keep-out rhs (R)
-        A_data, d, ko_rhs = out[:self._n_a], out[self._n_a:self._n_a + 3 * H], out[self._n_a + 3 * H:]
+        A_data, d, ko_rhs = self._qp_data_numpy(lin)
         lo, hi = self._lo.copy(), self._hi.copy()
         lo[:3 * H] = hi[:3 * H] = d
         lo[self._ko_row0:self._box_row0] = np.where(lin.active, ko_rhs, -np.inf)
@@ -475,6 +537,61 @@ class MPCSafetyFilter:
         q[:3 * H] *= lin.x_prop.reshape(-1)
         q[3 * H:6 * H] *= lin.u_prop.reshape(-1)
         return q, A_data, lo, hi
+
+    def _qp_data_casadi(self, lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A's data (CSC order), dynamics offsets (3H) and keep-out rhs (R) from the casadi Function."""
+        H = self.config.horizon
+        theta = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), lin.anchors.reshape(-1),
+                                lin.centres.reshape(-1), lin.radii, lin.active.astype(float)])
+        out = self._qp_data(theta).full().reshape(-1)  # one output: A data, then d (3H), then keep-out rhs (R)
+        return out[:self._n_a], out[self._n_a:self._n_a + 3 * H], out[self._n_a + 3 * H:]
+
+    def _qp_data_numpy(self, lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The same numbers as :meth:`_qp_data_casadi`, vectorised: the Jacobians of the midpoint model
+        of :func:`casadi_step` written out (``A_k = I + dt e_th-column``, ``B_k``) and the keep-out
+        normals ``(a - c) / |a - c|`` (zero for inactive rows)."""
+        dt = self.config.dt
+        xb, ub = lin.x_bar[:-1], lin.u_bar  # (H, 3): the state each interval starts from, its input
+        vx, vy, wz = ub[:, 0], ub[:, 1], ub[:, 2]
+        h = xb[:, 2] + 0.5 * dt * wz
+        c, s = np.cos(h), np.sin(h)
+        fx, fy = dt * (c * vx - s * vy), dt * (s * vx + c * vy)  # position increments
+        ax, ay = -fy, fx  # d(increment)/d(theta)
+        H = len(ub)
+        A = np.zeros((H, 3, 3))
+        A[:, 0, 0] = A[:, 1, 1] = A[:, 2, 2] = 1.0
+        A[:, 0, 2], A[:, 1, 2] = ax, ay
+        B = np.zeros((H, 3, 3))
+        B[:, 0, 0], B[:, 0, 1], B[:, 0, 2] = dt * c, -dt * s, 0.5 * dt * ax
+        B[:, 1, 0], B[:, 1, 1], B[:, 1, 2] = dt * s, dt * c, 0.5 * dt * ay
+        B[:, 2, 2] = dt
+        nxt = xb + np.column_stack([fx, fy, dt * wz])
+        d = (nxt - np.einsum("kij,kj->ki", A, xb) - np.einsum("kij,kj->ki", B, ub)).reshape(-1)
+        rel = lin.anchors - lin.centres
+        g = np.sqrt(np.einsum("rc,rc->r", rel, rel))
+        n = np.where(lin.active[:, None], rel / np.maximum(g, 1e-300)[:, None], 0.0)
+        rhs = np.where(lin.active, lin.radii - g + np.einsum("rc,rc->r", n, lin.anchors), 0.0)
+        values = self._values_template.copy()
+        values[self._slot_a] = -A[1:].reshape(-1)
+        values[self._slot_b] = -B.reshape(-1)
+        values[self._slot_n] = n.reshape(-1)
+        out = np.empty_like(values)
+        out[self._entry_pos] = values
+        return out, d, rhs
+
+    def _check_qp_data(self, rng: np.random.Generator) -> None:
+        """The numpy QP data equal the casadi Function's on a random linearisation (raises otherwise)."""
+        cfg = self.config
+        H, R = cfg.horizon, self.n_rows
+        u_bar = rng.uniform(-1.0, 1.0, (H, 3)) * self._vmax
+        x_bar = np.vstack([np.zeros(3), rollout(u_bar, cfg.dt, wrap=False)])
+        centres = rng.uniform(-3.0, 3.0, (R, 2))
+        lin = Linearization(np.zeros((H, 3)), np.zeros((H, 3)), x_bar, u_bar, np.zeros(3), self._row_step,
+                            centres, rng.uniform(0.3, 1.0, R), rng.uniform(size=R) < 0.7,
+                            centres + rng.uniform(-2.0, 2.0, (R, 2)))
+        for ours, theirs in zip(self._qp_data_numpy(lin), self._qp_data_casadi(lin)):
+            if ours.shape != theirs.shape or not np.allclose(ours, theirs, rtol=1e-12, atol=1e-12):
+                raise RuntimeError("numpy QP data differ from the casadi model")  # a bug in this module
 
     def _constant_bounds(self) -> None:
         """Bounds and linear-cost factors that do not change between calls."""
@@ -501,43 +618,55 @@ class MPCSafetyFilter:
                   u_bar: np.ndarray | None = None) -> Linearization:
         """The QP instance for a proposal (H, 3) at the linearisation point ``u_bar`` (H, 3)
         (default: the proposal projected onto the speed/acceleration bounds)."""
+        return self._linearize_at(self._call_data(waypoints, state, obstacles), u_bar)
+
+    def _call_data(self, waypoints: np.ndarray, state: RobotState, obstacles: Obstacles) -> _CallData:
+        """What every SQP iterate of one call shares: the proposal, the current velocity, the opponent
+        rows and the usable obstacle points."""
         cfg = self.config
         H, M = cfg.horizon, cfg.n_obstacle_points
         w = np.asarray(waypoints, dtype=float).reshape(H, 3)
-        v0 = np.asarray(state.velocity, dtype=float).reshape(3)
-        v0 = np.clip(v0, -np.asarray(cfg.max_speed), np.asarray(cfg.max_speed))
+        v0 = np.clip(np.asarray(state.velocity, dtype=float).reshape(3), -self._vmax, self._vmax)
         u_prop = waypoints_to_velocities(w, cfg.dt)
         x_prop = np.column_stack([w[:, :2], unwrap_headings(w)])
-        if u_bar is None:
-            u_bar = project_velocities(u_prop, v0, cfg)
-        x_bar = np.vstack([np.zeros(3), rollout(u_bar, cfg.dt, wrap=False)])
         R = self.n_rows
         centres = np.zeros((R, 2))
         radii = np.zeros(R)
         active = np.zeros(R, dtype=bool)
-        base = np.arange(H) * (1 + M)
         if obstacles.opponent is not None:
+            base = np.arange(H) * (1 + M)
             c, r = predicted_opponent(obstacles.opponent, np.arange(1, H + 1) * cfg.dt, cfg)
             centres[base], radii[base], active[base] = c, r + cfg.backoff, True
-        points = _finite_points(obstacles.points)
+        return _CallData(u_prop, x_prop, v0, centres, radii, active, _finite_points(obstacles.points))
+
+    def _linearize_at(self, call: _CallData, u_bar: np.ndarray | None) -> Linearization:
+        cfg = self.config
+        H, M = cfg.horizon, cfg.n_obstacle_points
+        if u_bar is None:
+            u_bar = project_velocities(call.u_prop, call.v0, cfg)
+        x_bar = np.vstack([np.zeros(3), rollout(u_bar, cfg.dt, wrap=False)])
+        centres, radii, active = call.centres.copy(), call.radii.copy(), call.active.copy()
+        points = call.points
         if len(points):
-            dist = np.linalg.norm(points[None, :, :] - x_bar[1:, None, :2], axis=2)  # (H, P)
-            for k in range(H):
-                rows = base[k] + 1 + np.arange(M)
-                chosen = select_points(points, dist[k], M, cfg.obstacle_range, cfg.point_separation)
-                n = len(chosen)
-                centres[rows[:n]], active[rows[:n]] = points[chosen], True
-                radii[rows[:n]] = cfg.robot_radius + cfg.margin + cfg.backoff
+            gap = points[None, :, :] - x_bar[1:, None, :2]
+            dist = np.sqrt(np.einsum("hpc,hpc->hp", gap, gap))  # (H, P)
+            chosen = select_points_per_step(points, dist, M, cfg.obstacle_range, cfg.point_separation)  # (H, M)
+            use = chosen >= 0
+            rows = self._point_rows[use]
+            centres[rows], active[rows] = points[chosen[use]], True
+            radii[rows] = cfg.robot_radius + cfg.margin + cfg.backoff
         anchors = tunnel_aware_anchors(x_bar[:, :2], self._row_step, centres,
                                        radii - cfg.backoff - cfg.clearance_tolerance)
         # an anchor on a centre has no normal: step off it toward the start (or backwards)
-        bad = active & (np.linalg.norm(anchors - centres, axis=1) < 1e-6)
+        off = anchors - centres
+        bad = active & (np.einsum("rc,rc->r", off, off) < 1e-12)
         if np.any(bad):
             away = -centres[bad]
             norm = np.linalg.norm(away, axis=1, keepdims=True)
             away = np.where(norm > 1e-6, away / np.maximum(norm, 1e-12), np.array([[-1.0, 0.0]]))
             anchors[bad] = centres[bad] + 1e-3 * away
-        return Linearization(u_prop, x_prop, x_bar, u_bar, v0, self._row_step.copy(), centres, radii, active, anchors)
+        return Linearization(call.u_prop, call.x_prop, x_bar, u_bar, call.v0, self._row_step, centres, radii, active,
+                             anchors)
 
     def solve_qp(self, lin: Linearization) -> QPSolution:
         """Update the QP's parameters to ``lin``, warm-start from the linearisation point, solve with OSQP."""
@@ -592,12 +721,20 @@ class MPCSafetyFilter:
                                     and np.all(np.isfinite(opp.covariance))):
             return None, {"reason": "opponent belief is not finite", "iterations": 0}
         steps, centres, radii = keepout_targets(obstacles, cfg)
-        u_bar = before = None
+        call = self._call_data(w, state, obstacles)
+        info: dict = {"iterations": 0, "solve_time": 0.0}
+        if cfg.skip_clear_qp:
+            plan = self._clear_proposal(call, steps, centres, radii)
+            if plan is not None:
+                info.update(status="proposal clear (QP optimum known, not solved)", cost=0.0, best_iteration=0,
+                            clearance=float(np.min(clearance(plan.waypoints, steps, centres, radii), initial=np.inf)))
+                return plan, info
+        u_bar = self._first_linearization(call, (steps, centres, radii))
+        before = None
         best: CertifiedPlan | None = None
         best_cost = np.inf
-        info: dict = {"iterations": 0, "solve_time": 0.0}
         for iteration in range(cfg.sqp_iterations):
-            lin = self.linearize(w, state, obstacles, u_bar)
+            lin = self._linearize_at(call, u_bar)
             sol = self.solve_qp(lin)
             info.update(iterations=iteration + 1, status=sol.status, solve_time=info["solve_time"] + sol.solve_time)
             slack = float(np.max(sol.slack, initial=0.0)) if np.all(np.isfinite(sol.slack)) else np.inf
@@ -626,6 +763,54 @@ class MPCSafetyFilter:
         if best is not None:
             info.pop("reason", None)
         return best, info
+
+    def _clear_proposal(self, call: _CallData, steps: np.ndarray, centres: np.ndarray,
+                        radii: np.ndarray) -> CertifiedPlan | None:
+        """The proposal itself, certified, when the QP's optimum is known to be it; else ``None``.
+
+        That is the case when the proposal is reachable (its velocities already satisfy the speed and
+        acceleration bounds) and every chord of its path up to each keep-out row's step stays at least
+        the QP's radius (``radius + backoff``) from that row's centre, for every keep-out disc of the
+        clearance check (a superset of the QP's rows). Linearised at the proposal the dynamics are
+        exact and no anchor is tunnelled, each tangent half-space contains its chord, so the proposal is
+        feasible with zero slack at zero cost: the unique optimum of the strictly convex QP. Its rollout
+        clears every radius by ``backoff``, so it also passes the certification test.
+        """
+        cfg = self.config
+        u = call.u_prop
+        if np.max(np.abs(project_velocities(u, call.v0, cfg) - u)) > 1e-9:
+            return None
+        poses = rollout(u, cfg.dt)
+        if len(steps):
+            path = np.vstack([np.zeros(2), poses[:, :2]])
+            start, seg = path[:-1], path[1:] - path[:-1]  # chords (H, 2)
+            rel = centres[:, None, :] - start[None]  # (K, H, 2)
+            along = np.clip(np.einsum("khi,hi->kh", rel, seg) / np.maximum(np.einsum("hi,hi->h", seg, seg), 1e-12),
+                            0.0, 1.0)
+            gap = rel - along[..., None] * seg[None]
+            dist = np.sqrt(np.einsum("khi,khi->kh", gap, gap))
+            dist[np.arange(1, cfg.horizon + 1)[None, :] > steps[:, None]] = np.inf  # only chords up to the row's step
+            if np.any(dist.min(axis=1) < radii + cfg.backoff):
+                return None
+        return CertifiedPlan(u.copy(), poses, True, 0.0, 0.0, "qp")
+
+    def _first_linearization(self, call: _CallData, targets: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+        """The first SQP linearisation point: the proposal projected onto the bounds, unless its rollout
+        breaks a keep-out radius, ``warm_linearization`` is on and the previous certified plan shifted by
+        ``replan_dt`` (projected from the current velocity) is still clear: then that plan, which in
+        closed loop is near this call's answer (fewer SQP iterations). A clear proposal is always the
+        first point, so a safe plan comes back exactly."""
+        cfg = self.config
+        projected = project_velocities(call.u_prop, call.v0, cfg)
+        prev = self._previous
+        if not cfg.warm_linearization or prev is None or not prev.success or len(targets[0]) == 0:
+            return projected
+        if np.min(clearance(rollout(projected, cfg.dt), *targets)) >= -cfg.clearance_tolerance:
+            return projected
+        shifted = project_velocities(shift_velocities(prev.velocities, cfg.replan_dt, cfg.dt, cfg.max_accel), call.v0, cfg)
+        if np.min(clearance(rollout(shifted, cfg.dt), *targets)) >= -cfg.clearance_tolerance:
+            return shifted
+        return projected
 
     def _fallback(self, state: RobotState, obstacles: Obstacles, waypoints: np.ndarray) -> CertifiedPlan:
         """The previous certified plan shifted by ``replan_dt`` if it is still clear, else a brake."""
