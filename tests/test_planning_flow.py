@@ -202,6 +202,21 @@ def test_flow_proposer_registry_seed_and_safe_plan_on_bad_input(tmp_path) -> Non
     loaded = FlowProposer(FlowProposerConfig(checkpoint=str(tmp_path / "p.pt"), n_steps=5, seed=3))
     assert loaded.condition == config and np.allclose(loaded.propose(inputs()), first, atol=1e-6)
     with pytest.raises(ValueError, match="checkpoint"):
-        FlowProposer(FlowProposerConfig())
+        FlowProposer(FlowProposerConfig(checkpoint=None))
     with pytest.raises(ValueError, match="n_steps"):
         FlowProposerConfig(n_steps=0)
+
+
+def test_zero_temperature_gives_the_same_plan_for_any_seed() -> None:
+    config = ConditionConfig(window=2, lidar_bins=8)
+    model = small_model(cond_dim=condition_dim(config))
+    plans = [FlowProposer(FlowProposerConfig(n_steps=5, seed=seed, condition=config, temperature=t),
+                          model=model).propose(inputs()) for t in (0.0, 1.0) for seed in (1, 2)]
+    assert np.allclose(plans[0], plans[1]) and not np.allclose(plans[2], plans[3])
+    with pytest.raises(ValueError, match="temperature"):
+        FlowProposerConfig(temperature=-0.5)
+
+
+def test_default_checkpoint_is_the_shipped_one() -> None:
+    proposer = FlowProposer()
+    assert proposer.config.checkpoint.endswith("flow_default.pt") and proposer.propose(inputs()).shape == (5, 3)

@@ -123,10 +123,11 @@ class FlowWaypointModel(nn.Module):
 
     @torch.no_grad()
     def sample(self, conditions: torch.Tensor, n_steps: int = 10, generator: torch.Generator | None = None,
-               n_samples: int = 1) -> torch.Tensor:
-        """Euler samples (B, n_samples, H, 3) for raw conditions (B, D)."""
+               n_samples: int = 1, temperature: float = 1.0) -> torch.Tensor:
+        """Euler samples (B, n_samples, H, 3) for raw conditions (B, D); ``temperature`` scales the initial
+        noise (1: the trained distribution, 0: the deterministic flow of the noise mean)."""
         cond = self.normalize_condition(conditions).repeat_interleave(n_samples, dim=0)
-        x1 = euler_sample(self, self.noise(cond.shape[0], generator), cond, n_steps)
+        x1 = euler_sample(self, temperature * self.noise(cond.shape[0], generator), cond, n_steps)
         return self.to_waypoints(x1).reshape(conditions.shape[0], n_samples, self.config.horizon, 3)
 
     def sample_stochastic(self, conditions: torch.Tensor, n_steps: int, noise_std: float | torch.Tensor,

@@ -31,6 +31,8 @@ class FlowProposerConfig:
     """Euler steps from noise (t=0) to waypoints (t=1)."""
     seed: int = 0
     """Seed of the proposer's ``torch.Generator`` (reset by :meth:`FlowProposer.reset`)."""
+    temperature: float = 1.0
+    """Scale of the initial noise of :meth:`FlowProposer.propose` (0: deterministic plans)."""
     condition: ConditionConfig = field(default_factory=ConditionConfig)
     """Condition layout, used when the checkpoint does not carry one."""
 
@@ -38,6 +40,8 @@ class FlowProposerConfig:
         _checks.positive_int("n_steps", self.n_steps)
         if not isinstance(self.seed, int):
             raise ValueError(f"seed must be an int, got {self.seed!r}")
+        if not 0.0 <= self.temperature <= 2.0:
+            raise ValueError(f"temperature must be in [0, 2], got {self.temperature!r}")
 
 
 @dataclass(frozen=True)
@@ -107,7 +111,8 @@ class FlowProposer:
         self.last_error = next((why for _, why in encoded if why is not None), None)
         if good:
             conditions = torch.as_tensor(np.stack([encoded[k][0] for k in good]))
-            samples = self.model.sample(conditions, self.config.n_steps, self._generator)[:, 0]
+            samples = self.model.sample(conditions, self.config.n_steps, self._generator,
+                                        temperature=self.config.temperature)[:, 0]
             out[good] = samples.numpy().astype(float)
         return out
 
