@@ -9,8 +9,8 @@ A swap is one override string (``"memory=none"``, ``"proposer.follow_distance=2.
 from __future__ import annotations
 
 from comatrack.policy import TrackingPolicy, preset
+from comatrack.sim.bench import evaluate
 from comatrack.sim.env import TrackEnv
-from comatrack.sim.metrics import outcome_from_dict, summarize
 
 VARIANTS = {"oracle": [], "oracle, memory=none": ["memory=none"], "oracle, safety=none": ["safety=none"]}
 
@@ -21,17 +21,7 @@ def run(suite: str = "dt", split: str = "val", episodes: int = 5, max_steps: int
     env = TrackEnv(suite=suite, split=split, observe_segmentation=True, max_steps=max_steps, episode_count=episodes)
     for label, overrides in (variants or VARIANTS).items():
         policy = TrackingPolicy(preset("oracle").with_overrides(overrides))
-        outcomes, references = [], []
-        for index in range(episodes):
-            obs, info = env.reset(options={"episode_index": index})
-            policy.reset()
-            while True:
-                obs, _, terminated, truncated, info = env.step(policy(obs, info))
-                if terminated or truncated:
-                    break
-            outcomes.append(outcome_from_dict(info["outcome"]))
-            references.append(info["reference_length"])
-        summary = summarize(outcomes, references)
+        summary = evaluate(env, policy, episodes)  # runs each episode's reset/step loop, as in example 01
         results[label] = summary
         print(f"{label:24s} SR {summary['SR']:5.1f}  TR {summary['TR']:5.1f}  CR {summary['CR']:5.1f}")
     env.close()

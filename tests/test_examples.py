@@ -32,3 +32,11 @@ def test_custom_stage():
     from comatrack import registry
 
     assert registry.lookup("proposer", "straight-line") is module.StraightLineProposer
+
+
+def test_train_proposer(tmp_path):
+    result = load("03_train_proposer").run(out=str(tmp_path), train_episodes=1, epochs=2, hidden=16,
+                                           eval_episodes=1, max_steps=12)
+    assert Path(result["checkpoint"]).exists() and Path(result["checkpoint"]).with_suffix(".csv").exists()
+    assert all(loss == loss and loss > 0 for loss in result["losses"])  # finite, positive flow-matching loss
+    assert result["summary"]["episodes"] == 1

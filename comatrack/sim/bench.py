@@ -146,6 +146,14 @@ def run_episode(env: TrackEnv, policy: Policy, index: int) -> dict[str, Any]:
             "reference_length": info["reference_length"], "wall_time_s": round(time.perf_counter() - start, 3)}
 
 
+def evaluate(env: TrackEnv, policy: Policy, episodes: int, seed: int = 0) -> dict[str, Any]:
+    """Run the first ``episodes`` episodes of ``env`` with ``policy`` in this process; returns the
+    :func:`~comatrack.sim.metrics.summarize` metrics (SR/TR/CR with 95 % intervals)."""
+    records = [run_episode(env, policy, index) for index in range(episodes)]
+    return summarize([outcome_from_dict(r) for r in records], [int(r["reference_length"]) for r in records],
+                     seed=seed)
+
+
 def _worker_run(index: int) -> dict[str, Any]:
     record = run_episode(_WORKER["env"], _WORKER["policy"], index)
     record["policy"] = _WORKER["policy_name"]
