@@ -107,6 +107,8 @@ class MPCConfig:
     skip_clear_qp: bool = True
     """Return a reachable proposal whose whole path clears every keep-out radius by ``backoff`` without
     solving: it is provably the QP's unique optimum (see :meth:`MPCSafetyFilter._clear_proposal`)."""
+    sqp_cost_tolerance: float = 0.01
+    """Also stop when a certified iterate lowers the best tracking cost by less than this fraction."""
     warm_linearization: bool = True
     """Start the SQP at the previous certified plan (shifted by ``replan_dt``) when it tracks the proposal
     better than the proposal projected onto the bounds does (fewer iterations in closed loop)."""
@@ -129,7 +131,7 @@ class MPCConfig:
         for name in ("dt", "robot_radius", "obstacle_range", "slack_linear", "slack_quadratic", "eps_abs", "sqp_tolerance",
                      "weight_position", "weight_heading"):
             _checks.positive(name, getattr(self, name))
-        for name in ("replan_dt", "margin", "backoff", "point_separation", "covariance_scale", "max_inflation", "max_slack",
+        for name in ("replan_dt", "margin", "backoff", "point_separation", "sqp_cost_tolerance", "covariance_scale", "max_inflation", "max_slack",
                      "clearance_tolerance", "eps_rel"):
             _checks.non_negative(name, getattr(self, name))
         if self.replan_dt > self.dt:
@@ -747,12 +749,16 @@ class MPCSafetyFilter:
             poses = rollout(u, cfg.dt)
             worst = float(np.min(clearance(poses, steps, centres, radii), initial=np.inf))
             certified = worst >= -(max(slack, 0.0) + cfg.clearance_tolerance)
+            stalled = False
             if certified:
                 cost = plan_cost(u, poses, lin, cfg)
+                stalled = best is not None and cost > (1.0 - cfg.sqp_cost_tolerance) * best_cost
                 if best is None or cost < best_cost:
                     best, best_cost = CertifiedPlan(u, poses, True, float(np.linalg.norm(u - lin.u_prop)),
                                                     max(slack, 0.0), "qp"), cost
                     info.update(clearance=worst, cost=cost, best_iteration=iteration + 1)
+                if stalled:
+                    break  # a certified iterate that barely improves on the best: the SQP has settled
             else:
                 info["reason"] = f"rollout violates a keep-out radius by {-worst:.4f} m"
             if np.max(np.abs(u - lin.u_bar)) <= cfg.sqp_tolerance:
