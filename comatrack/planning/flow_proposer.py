@@ -31,8 +31,11 @@ class FlowProposerConfig:
     """Euler steps from noise (t=0) to waypoints (t=1)."""
     seed: int = 0
     """Seed of the proposer's ``torch.Generator`` (reset by :meth:`FlowProposer.reset`)."""
-    temperature: float = 1.0
-    """Scale of the initial noise of :meth:`FlowProposer.propose` (0: deterministic plans)."""
+    temperature: float = 0.0
+    """Scale of the initial noise of :meth:`FlowProposer.propose`: 0 (default) integrates the flow from the
+    noise mean, one deterministic plan per input, which drives better than random samples (STT val, 12
+    episodes, classical perception: SR 58 vs 42 at 1); 1 samples the trained distribution.
+    :meth:`FlowProposer.propose_stochastic` always starts from full noise."""
     condition: ConditionConfig = field(default_factory=ConditionConfig)
     """Condition layout, used when the checkpoint does not carry one."""
 
