@@ -1,15 +1,22 @@
 """Planning benchmark: MPC safety-filter solve time vs casadi+ipopt, and flow-sampling latency.
 
-    python benchmarks/planning.py [--episodes 5] [--steps 100] [--random 200] [--repeats 200]
+    taskset -c 0 python benchmarks/planning.py [--episodes 5] [--steps 100] [--random 200] [--repeats 200]
+                                               [--policy-episodes 2] [--policy-steps 150]
 
-MPC problems come from closed-loop duel episodes on a tiny kinematic stand-in (no simulator import):
+MPC problems come from closed-loop duel episodes on a tiny kinematic stand-in (not the simulator):
 the tracker follows a walking target with the ``pursuit`` proposer through the ``mpc`` filter, an
 opponent robot starts 0.5 m ahead and wanders, walls are lidar points. Every call's first QP is
 recorded and re-solved, in episode order, by OSQP (the filter's own solver, warm-started) and by ipopt
 on the same instances (:class:`~comatrack.planning.mpc_reference.IpoptReference`), in the same run.
 A second set of adversarial random instances (opponent placed on the proposed path) is timed the same
-way. Flow latency: the default-size velocity network (untrained weights: latency does not depend on
-them), Euler sampling at 5 and 10 steps, batch 1 and 16.
+way. Policy-like instances: the same stand-in episodes with the obstacles ``TrackingPolicy`` passes (the
+opponent belief and the 24 nearest returns of a 120-ray lidar in a room with pillars); and, with
+``--policy-episodes``, the certify calls of the real ``classical`` policy in simulated STT and duel-random
+episodes. For those, ``certify`` is timed end to end with OSQP and with ipopt as the QP solver (the same
+SQP, checks and fallbacks; interleaved call by call), and every QP the calls solve with both solvers.
+OSQP and ipopt are both warm-started at the linearisation point; one-time builds are excluded.
+Flow latency: the default-size velocity network (untrained weights: latency does not depend on them),
+Euler sampling at 5 and 10 steps, batch 1 and 16.
 """
 
 from __future__ import annotations
@@ -135,22 +142,24 @@ def random_problems(rng: np.random.Generator, mpc: MPCSafetyFilter, n: int) -> l
 
 
 def time_solvers(mpc: MPCSafetyFilter, reference: IpoptReference, problems: list[Linearization]) -> dict:
-    """Wall time (s) per instance of OSQP (parameter update + warm-started solve; one pass over the
-    instances in order) and of ipopt (a second pass), plus their agreement."""
+    """Wall time (s) per instance of OSQP (parameter update + warm-started solve, the instances in order)
+    and of ipopt (warm-started at the same linearisation point), interleaved instance by instance so a
+    noisy machine loads both alike, plus their agreement."""
     osqp_t, ipopt_t, ours, theirs = [], [], [], []
     for lin in problems:
         start = time.perf_counter()
         ours.append(mpc.solve_qp(lin))
         osqp_t.append(time.perf_counter() - start)
-    for lin in problems:
         start = time.perf_counter()
         theirs.append(reference.solve(lin))
         ipopt_t.append(time.perf_counter() - start)
     agree = sum(ok == (sol.status == "solved") for sol, (_, _, _, ok) in zip(ours, theirs))
+    disagree = [f"{sol.status}/ipopt {'ok' if ok else 'failed'}" for sol, (_, _, _, ok) in zip(ours, theirs)
+                if ok != (sol.status == "solved")]
     diffs = [float(np.max(np.abs(sol.u - u_ref))) for sol, (u_ref, _, _, ok) in zip(ours, theirs)
              if ok and sol.status == "solved"]
     return {"osqp": np.array(osqp_t), "ipopt": np.array(ipopt_t), "max_diff": max(diffs, default=float("nan")),
-            "agree": agree, "n": len(problems), "solved": len(diffs)}
+            "agree": agree, "disagree": disagree, "n": len(problems), "solved": len(diffs)}
 
 
 class IpoptQPFilter(MPCSafetyFilter):
@@ -181,15 +190,10 @@ def replay_certify(mpc: MPCSafetyFilter, calls: list) -> tuple[np.ndarray, list,
     return np.array(times), plans, qps
 
 
-def policy_like(rng: np.random.Generator, mpc: MPCSafetyFilter, reference: IpoptReference, episodes: int,
-                steps: int) -> dict:
-    """Policy-like instances: closed-loop duel episodes whose obstacles are what ``TrackingPolicy`` passes
-    (the opponent belief and the 24 nearest lidar returns). Times ``certify`` end to end with OSQP and
-    with ipopt as the QP solver on the same recorded calls, and every QP those calls solve (all SQP
-    iterates) with both solvers."""
-    calls: list = []
-    for _ in range(episodes):
-        episode_problems(rng, mpc, steps, lidar=True, calls=calls)
+def compare_certify(mpc: MPCSafetyFilter, reference: IpoptReference, calls: list) -> dict:
+    """``certify`` on recorded calls with OSQP and with ipopt as the QP solver (interleaved call by call,
+    each filter in its own episode order), and every QP those calls solve (all SQP iterates) timed
+    with both solvers."""
     qps: list[Linearization] = []
     solve = mpc.solve_qp
     mpc.solve_qp = lambda lin: (qps.append(lin), solve(lin))[1]  # record every QP of a replay
@@ -198,14 +202,70 @@ def policy_like(rng: np.random.Generator, mpc: MPCSafetyFilter, reference: Ipopt
     finally:
         del mpc.solve_qp
     ipopt_filter = IpoptQPFilter(mpc.config, reference)
-    osqp_t, osqp_plans, n_qp = replay_certify(mpc, calls)
-    ipopt_t, ipopt_plans, _ = replay_certify(ipopt_filter, calls)
+    osqp_t, osqp_plans, n_qp, ipopt_t, ipopt_plans = [], [], [], [], []
+    for k in range(len(calls)):
+        t, plans, n = replay_certify(mpc, calls[k:k + 1])
+        osqp_t.append(t[0]), osqp_plans.append(plans[0]), n_qp.append(n[0])
+        t, plans, _ = replay_certify(ipopt_filter, calls[k:k + 1])
+        ipopt_t.append(t[0]), ipopt_plans.append(plans[0])
     same = sum(a.source == b.source for a, b in zip(osqp_plans, ipopt_plans))
     diff = max((float(np.max(np.abs(a.velocities - b.velocities))) for a, b in zip(osqp_plans, ipopt_plans)
                 if a.source == b.source == "qp"), default=float("nan"))
-    return {"certify_osqp": osqp_t, "certify_ipopt": ipopt_t, "qp": time_solvers(mpc, reference, qps),
+    return {"certify_osqp": np.array(osqp_t), "certify_ipopt": np.array(ipopt_t), "qp": time_solvers(mpc, reference, qps),
             "qps_per_call": np.array(n_qp), "same_source": same, "plan_diff": diff, "n": len(calls),
             "points": float(np.mean([len(c[2].points) for c in calls]))}
+
+
+def policy_like(rng: np.random.Generator, mpc: MPCSafetyFilter, reference: IpoptReference, episodes: int,
+                steps: int) -> dict:
+    """Policy-like instances: closed-loop duel episodes on the stand-in whose obstacles are what
+    ``TrackingPolicy`` passes (the opponent belief and the 24 nearest lidar returns)."""
+    calls: list = []
+    for _ in range(episodes):
+        episode_problems(rng, mpc, steps, lidar=True, calls=calls)
+    return compare_certify(mpc, reference, calls)
+
+
+def policy_calls(episodes: int, max_steps: int, suites: tuple[str, ...] = ("stt", "duel-random")) -> list:
+    """The certify calls of the real ``classical`` TrackingPolicy in simulated episodes (test split)."""
+    from comatrack.policy import TrackingPolicy, preset  # the simulator only for this optional set
+    from comatrack.sim.env import TrackEnv
+
+    calls: list = []
+    for suite in suites:
+        env = TrackEnv(suite=suite, split="test", max_steps=max_steps, episode_count=episodes)
+        policy = TrackingPolicy(preset("classical"))
+        certify, first = policy.safety.certify, [True]
+
+        def record(waypoints, state, obstacles, certify=certify, first=first):
+            calls.append((np.array(waypoints, dtype=float), state, obstacles, first[0]))
+            first[0] = False
+            return certify(waypoints, state, obstacles)
+
+        policy.safety.certify = record
+        for index in range(episodes):
+            obs, info = env.reset(options={"episode_index": index})
+            policy.reset()
+            first[0] = True
+            while True:
+                obs, _, terminated, truncated, info = env.step(policy.act(obs))
+                if terminated or truncated:
+                    break
+        env.close()
+    return calls
+
+
+def report_certify(name: str, result: dict) -> None:
+    co, ci, n_qp = result["certify_osqp"], result["certify_ipopt"], result["qps_per_call"]
+    print(f"  {name} ({result['n']} certify calls; opponent + {result['points']:.0f} obstacle points on "
+          f"average; QPs per call: mean {n_qp.mean():.2f}, none for {np.mean(n_qp == 0):.0%}, max {n_qp.max()})")
+    print(f"    certify() with OSQP            p50 {pct(co, 50):7.3f} ms   p99 {pct(co, 99):7.3f} ms")
+    print(f"    certify() with ipopt as solver p50 {pct(ci, 50):7.3f} ms   p99 {pct(ci, 99):7.3f} ms   "
+          f"(same plan source {result['same_source']}/{result['n']}; max |u_osqp - u_ipopt| "
+          f"{result['plan_diff']:.1e})")
+    print(f"    ratio ipopt/OSQP: p50 {np.percentile(ci, 50) / np.percentile(co, 50):6.1f}x   "
+          f"p99 {np.percentile(ci, 99) / np.percentile(co, 99):6.1f}x")
+    report_mpc(f"{name}, every QP solved (all SQP iterates)", result["qp"])
 
 
 def pct(values: np.ndarray, q: float) -> float:
@@ -215,7 +275,8 @@ def pct(values: np.ndarray, q: float) -> float:
 def report_mpc(name: str, result: dict) -> None:
     o, i = result["osqp"], result["ipopt"]
     print(f"  {name}: {result['n']} QPs ({result['solved']} feasible; OSQP and ipopt agree on feasibility "
-          f"{result['agree']}/{result['n']}; max |u_osqp - u_ipopt| = {result['max_diff']:.1e})")
+          f"{result['agree']}/{result['n']}{' ' + str(result['disagree']) if result['disagree'] else ''}; "
+          f"max |u_osqp - u_ipopt| = {result['max_diff']:.1e})")
     print(f"    OSQP   p50 {pct(o, 50):7.3f} ms   p99 {pct(o, 99):7.3f} ms")
     print(f"    ipopt  p50 {pct(i, 50):7.3f} ms   p99 {pct(i, 99):7.3f} ms")
     print(f"    ratio ipopt/OSQP: p50 {np.percentile(i, 50) / np.percentile(o, 50):6.1f}x   "
@@ -255,7 +316,8 @@ def flow_latency(repeats: int) -> dict:
     return out
 
 
-def run(episodes: int = 5, steps: int = 100, random: int = 200, repeats: int = 200, seed: int = 0) -> dict:
+def run(episodes: int = 5, steps: int = 100, random: int = 200, repeats: int = 200, seed: int = 0,
+        policy_episodes: int = 0, policy_steps: int = 150) -> dict:
     """Run the benchmark, print its figures and return them."""
     torch.set_num_threads(1)
     rng = np.random.default_rng(seed)
@@ -271,6 +333,7 @@ def run(episodes: int = 5, steps: int = 100, random: int = 200, repeats: int = 2
     closed_loop = time_solvers(mpc, reference, problems)
     adversarial = time_solvers(mpc, reference, random_problems(rng, mpc, random))
     policy = policy_like(rng, mpc, reference, episodes, steps)
+    real = compare_certify(mpc, reference, policy_calls(policy_episodes, policy_steps)) if policy_episodes else None
     flow = flow_latency(repeats)
     ct = np.array(certify_times)
     print(f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs (compare ratios, not ms)")
@@ -279,23 +342,15 @@ def run(episodes: int = 5, steps: int = 100, random: int = 200, repeats: int = 2
           f"  (plans by source: {sources})")
     report_mpc("closed-loop duel episodes, first QP of each call", closed_loop)
     report_mpc("adversarial random instances", adversarial)
-    co, ci, n_qp = policy["certify_osqp"], policy["certify_ipopt"], policy["qps_per_call"]
-    print(f"  policy-like duel episodes ({policy['n']} certify calls; opponent + {policy['points']:.0f} nearest lidar "
-          f"points on average; QPs per call: mean {n_qp.mean():.2f}, none for {np.mean(n_qp == 0):.0%}, "
-          f"max {n_qp.max()})")
-    print(f"    certify() with OSQP            p50 {pct(co, 50):7.3f} ms   p99 {pct(co, 99):7.3f} ms")
-    print(f"    certify() with ipopt as solver p50 {pct(ci, 50):7.3f} ms   p99 {pct(ci, 99):7.3f} ms   "
-          f"(same plan source {policy['same_source']}/{policy['n']}; max |u_osqp - u_ipopt| "
-          f"{policy['plan_diff']:.1e})")
-    print(f"    ratio ipopt/OSQP: p50 {np.percentile(ci, 50) / np.percentile(co, 50):6.1f}x   "
-          f"p99 {np.percentile(ci, 99) / np.percentile(co, 99):6.1f}x")
-    report_mpc("policy-like duel episodes, every QP solved (all SQP iterates)", policy["qp"])
+    report_certify("policy-like duel episodes on the stand-in", policy)
+    if real is not None:
+        report_certify("real classical TrackingPolicy, STT + duel-random", real)
     print("Flow proposer sampling latency (default net: hidden 256, depth 3; torch threads 1)")
     for (steps_, batch), (p50, p99) in ((k, v) for k, v in flow.items() if k != "propose"):
         print(f"  Euler {steps_:2d} steps, batch {batch:2d}: p50 {p50:6.2f} ms  p99 {p99:6.2f} ms")
     print(f"  FlowProposer.propose (encode + 10 steps, batch 1): p50 {flow['propose'][0]:.2f} ms  "
           f"p99 {flow['propose'][1]:.2f} ms")
-    return {"certify": ct, "closed_loop": closed_loop, "adversarial": adversarial, "policy": policy, "flow": flow,
+    return {"certify": ct, "closed_loop": closed_loop, "adversarial": adversarial, "policy": policy, "real": real, "flow": flow,
             "sources": sources}
 
 
@@ -306,5 +361,9 @@ if __name__ == "__main__":
     parser.add_argument("--random", type=int, default=200)
     parser.add_argument("--repeats", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--policy-episodes", type=int, default=2,
+                        help="episodes per suite (STT, duel-random) of the real classical policy whose certify calls "
+                             "are replayed; 0 skips (it runs the simulator)")
+    parser.add_argument("--policy-steps", type=int, default=150)
     args = parser.parse_args()
-    run(args.episodes, args.steps, args.random, args.repeats, args.seed)
+    run(args.episodes, args.steps, args.random, args.repeats, args.seed, args.policy_episodes, args.policy_steps)
