@@ -114,9 +114,10 @@ class MPCConfig:
     better than the proposal projected onto the bounds does (fewer iterations in closed loop)."""
     sqp_tolerance: float = 1e-2
     """Stop iterating when the iterate moves the velocities by less than this (max abs, m/s or rad/s)."""
-    eps_abs: float = 1e-5
-    """OSQP absolute tolerance (polishing then makes the answer exact when it succeeds)."""
-    eps_rel: float = 1e-5
+    eps_abs: float = 1e-6
+    """OSQP absolute tolerance (1e-5 saves about a quarter of the ADMM iterations, but when polishing then
+    fails the answer can be 4e-3 from the exact one: measured on the policy's QPs)."""
+    eps_rel: float = 1e-6
     """OSQP relative tolerance."""
     max_iter: int = 4000
     """OSQP iteration cap."""
