@@ -265,6 +265,12 @@ def report_certify(name: str, result: dict) -> None:
           f"{result['plan_diff']:.1e})")
     print(f"    ratio ipopt/OSQP: p50 {np.percentile(ci, 50) / np.percentile(co, 50):6.1f}x   "
           f"p99 {np.percentile(ci, 99) / np.percentile(co, 99):6.1f}x")
+    solving = n_qp > 0  # the p50 above falls among calls that solve nothing when most do: these are the others
+    if solving.any():
+        so, si = co[solving], ci[solving]
+        print(f"    calls that solve a QP ({solving.sum()}): OSQP p50 {pct(so, 50):7.3f} ms  p99 {pct(so, 99):7.3f} ms; "
+              f"ipopt p50 {pct(si, 50):7.3f} ms  p99 {pct(si, 99):7.3f} ms; ratio p50 "
+              f"{np.percentile(si, 50) / np.percentile(so, 50):5.1f}x  p99 {np.percentile(si, 99) / np.percentile(so, 99):5.1f}x")
     report_mpc(f"{name}, every QP solved (all SQP iterates)", result["qp"])
 
 
