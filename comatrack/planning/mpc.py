@@ -28,8 +28,14 @@ After each QP the velocities are rolled out through the nonlinear model; an iter
 QP solved and the rollout keeps every keep-out radius (all obstacle points, not only the selected ones)
 to within the slack used plus ``clearance_tolerance``. The problem is re-linearised at each iterate (at
 the midpoint back toward the previous point when the iterate's rollout broke a radius: a damped step),
-up to ``sqp_iterations``, stopping when the iterate repeats; the certified iterate of least tracking
-cost is returned. With none, the fallback chain runs: the previous certified plan shifted by one control
+up to ``sqp_iterations``, stopping when the iterate repeats or a certified iterate no longer lowers the
+best tracking cost by ``sqp_cost_tolerance``; the certified iterate of least tracking cost is returned.
+The first linearisation point is the projected proposal, or, when that breaks a radius, the previous
+certified plan shifted by one control step if it is still clear (``warm_linearization``). A reachable
+proposal whose whole path clears every radius by ``backoff`` is the QP's unique optimum and is returned
+without a solve (``skip_clear_qp``). Per call the QP's numbers (the Jacobians ``A_k, B_k``, offsets and
+keep-out rows) are computed in numpy on the fixed sparsity pattern; the casadi Function of the same
+symbols defines them and is checked against the numpy path when the filter is built. With none, the fallback chain runs: the previous certified plan shifted by one control
 step if it is still clear of the current obstacles and reachable from the current velocity, else a
 brake at the acceleration limits; both with ``success=False``. ``certify`` never raises.
 """
