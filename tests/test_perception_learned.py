@@ -156,12 +156,15 @@ def test_text_encoder_handles_unknown_words_and_padding() -> None:
 def test_training_runs_deterministically_with_tiny_budget(tmp_path: Path) -> None:
     from comatrack.learning.perception_training import TrainArgs, train
 
-    args = dict(episodes=1, duel_episodes=0, every=10, steps=20, detector_epochs=1, embed_steps=3, batch=8,
-                threads=1, cache=str(tmp_path / "frames.pkl"))
+    args = dict(episodes=1, duel_episodes=0, calib_episodes=1, every=10, steps=20, detector_epochs=1,
+                embed_steps=3, batch=8, threads=1, cache=str(tmp_path / "frames.pkl"))
     first = train(TrainArgs(out=str(tmp_path / "a.pt"), **args), log=lambda *_: None)
     second = train(TrainArgs(out=str(tmp_path / "b.pt"), **args), log=lambda *_: None)
     for key in ("detector", "crop", "text"):
         for name, tensor in first[key].items():
             torch.testing.assert_close(tensor, second[key][name], rtol=0, atol=0, msg=f"{key}.{name}")
+    assert first["config"]["threshold"] == second["config"]["threshold"]
+    assert 0.0 < first["config"]["threshold"] < 1.0
     loaded = CNNDetector(checkpoint=str(tmp_path / "a.pt"))
+    assert loaded.threshold == first["config"]["threshold"]
     assert isinstance(loaded.detect(render(SyntheticScene())), list)

@@ -2,17 +2,23 @@
 
 1. Render labelled frames from the train split (:mod:`comatrack.learning.perception_data`); boxes come
    from the segmentation masks (the oracle), identities and appearance from the privileged info.
-2. Train the centre-heatmap detector on all views (focal loss on the heatmap, L1 on size and offset).
+2. Train the centre-heatmap detector on all views (focal loss on the heatmap, L1 on size and offset),
+   then calibrate its heatmap threshold on held-out train-split episodes (never rendered for training,
+   never the val split): the lowest threshold whose precision reaches ``calib_precision``.
 3. Train the crop encoder and the text encoder jointly: a supervised-contrastive re-ID loss (same person in
    other frames is positive) plus a text-to-crop InfoNCE (crops whose shirt and trousers match the
    instruction are positive). Instructions come from the train split's ("seen") templates and a
-   compositional augmentation grammar (:mod:`comatrack.perception.phrases`).
+   compositional augmentation grammar built from those templates only (:mod:`comatrack.perception.phrases`),
+   plus token noise (unknown words inserted, filler words dropped); the test split's templates are never used.
 4. Save one checkpoint (``torch.load(..., weights_only=True)``): state dicts, vocabulary and config.
 
 Entry point: :func:`main` (``argv`` as for argparse) or :func:`train` with :class:`TrainArgs`. The defaults
-are the settings of the shipped checkpoint (``comatrack/perception/data/perception_cnn.pt``): about 1650
-frames, 2060 detector steps and 2000 encoder steps; on 2 idle cores roughly 5 min of rendering and 12 min
-of training. Results are bit-identical for the same frames and ``threads``.
+train everything from scratch (about 1680 training frames plus 190 calibration frames, 2090 detector steps,
+2000 encoder steps). The shipped checkpoint (``comatrack/perception/data/perception_cnn.pt``) was made with
+``--init <first checkpoint> --stride 4 --detector-epochs 0 --threads 1``: the first checkpoint's detector
+and crop encoder kept, the threshold calibrated, the text encoder retrained (README, "Learned stages").
+Results are bit-identical for the same frames and ``threads`` (``workers`` does not change them). On a
+shared, oversubscribed machine ``--threads 1`` is several times faster than 2 (thread barriers stall).
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ from __future__ import annotations
 import argparse
 import pickle
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -29,10 +35,11 @@ from torch.nn import functional as F
 
 from comatrack.contract import VIEWS
 from comatrack.perception.language import COLOURS, tokenize
-from comatrack.perception.networks import (CLASSES, STRIDE, CropEncoder, DetectorNet, TextEncoder, Vocabulary,
-                                           crop_batch)
+from comatrack.perception.common import box_iou
+from comatrack.perception.networks import (CLASSES, PAD, STRIDE, UNK, CropEncoder, DetectorNet, TextEncoder,
+                                           Vocabulary, crop_batch, decode)
 from comatrack.perception.oracle import mask_boxes, seg_label
-from comatrack.perception.phrases import compose
+from comatrack.perception.phrases import LOWER, UPPER, compose
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "perception" / "data" / "perception_cnn.pt"
 
@@ -51,10 +58,14 @@ class TrainArgs:
     """keep every n-th control step"""
     steps: int = 60
     """control steps rendered per episode"""
+    calib_episodes: int = 12
+    """held-out train-split DT episodes (after the training ones) for the threshold calibration"""
+    calib_precision: float = 0.90
+    """calibrated threshold: the lowest whose precision on the held-out frames reaches this"""
     cache: str = ""
-    """pickle file caching the rendered frames (empty: no cache)"""
+    """pickle file caching the rendered frames (empty: no cache; calibration frames go to <cache>.calib)"""
     detector_epochs: int = 10
-    """passes over the views for the detector"""
+    """passes over the views for the detector (0 with ``init``: keep its detector, only calibrate)"""
     embed_steps: int = 2000
     """optimiser steps of the crop/text encoders"""
     batch: int = 32
@@ -63,15 +74,44 @@ class TrainArgs:
     """Adam learning rate"""
     dim: int = 32
     """embedding size"""
+    stride: int = STRIDE
+    """detector output stride: 4 (the shipped architecture) or 2 (an extra stride-2 path for far people)"""
     min_height: float = 6.0
     """smallest box (px) used for crops"""
     seed: int = 0
     """seed of every generator"""
     threads: int = 2
-    """torch CPU threads (fixed for determinism)"""
+    """torch CPU threads per stage (fixed for determinism)"""
+    init: str = ""
+    """checkpoint to start from (empty: from scratch): detector weights copied where the shapes match
+    (warm start), and its crop encoder kept fixed (only the text encoder is trained, into its space)"""
+    freeze_backbone: int = 0
+    """1: with ``init``, keep the warm-started detector layers fixed and train only the new stride-2 path
+    and the heads (a fraction of the compute of a full detector run)"""
+    workers: int = 2
+    """1: the stages one after the other; 2: the encoder stage in a second process beside the detector's
+    (same result)"""
 
 
 # --- data ---------------------------------------------------------------------------------------------
+
+def load_calibration_frames(args: TrainArgs) -> list:
+    """Held-out train-split DT frames (episodes ``episodes .. episodes + calib_episodes - 1``), cached."""
+    if not args.calib_episodes:
+        return []
+    path = Path(args.cache + ".calib") if args.cache else None
+    if path is not None and path.exists():
+        with open(path, "rb") as handle:
+            return pickle.load(handle)
+    from comatrack.learning.perception_data import collect
+
+    frames = collect("dt", "train", range(args.episodes, args.episodes + args.calib_episodes), every=args.every,
+                     steps=args.steps, seed=args.seed)
+    if path is not None:
+        with open(path, "wb") as handle:
+            pickle.dump(frames, handle)
+    return frames
+
 
 def load_frames(args: TrainArgs) -> list:
     """Rendered train frames (from the cache when it exists)."""
@@ -93,17 +133,18 @@ def load_frames(args: TrainArgs) -> list:
     return frames
 
 
-def detector_targets(boxes: list[tuple[np.ndarray, int]], height: int, width: int) -> dict[str, np.ndarray]:
+def detector_targets(boxes: list[tuple[np.ndarray, int]], height: int, width: int,
+                     stride: int = STRIDE) -> dict[str, np.ndarray]:
     """CenterNet targets for one view: heat (C, h, w), size/offset (2, h, w), mask (h, w)."""
-    h, w = height // STRIDE, width // STRIDE
+    h, w = height // stride, width // stride
     heat = np.zeros((len(CLASSES), h, w), np.float32)
     size = np.zeros((2, h, w), np.float32)
     offset = np.zeros((2, h, w), np.float32)
     mask = np.zeros((h, w), np.float32)
     ys, xs = np.mgrid[0:h, 0:w]
     for box, cls in sorted(boxes, key=lambda b: -(b[0][2] - b[0][0]) * (b[0][3] - b[0][1])):
-        bw, bh = (box[2] - box[0]) / STRIDE, (box[3] - box[1]) / STRIDE
-        cx, cy = (box[0] + box[2]) / 2 / STRIDE, (box[1] + box[3]) / 2 / STRIDE
+        bw, bh = (box[2] - box[0]) / stride, (box[3] - box[1]) / stride
+        cx, cy = (box[0] + box[2]) / 2 / stride, (box[1] + box[3]) / 2 / stride
         ix, iy = int(np.clip(np.floor(cx), 0, w - 1)), int(np.clip(np.floor(cy), 0, h - 1))
         sx, sy = max(0.5, bw / 6), max(0.5, bh / 6)
         g = np.exp(-0.5 * (((xs - ix) / sx) ** 2 + ((ys - iy) / sy) ** 2))
@@ -115,7 +156,7 @@ def detector_targets(boxes: list[tuple[np.ndarray, int]], height: int, width: in
     return {"heat": heat, "size": size, "offset": offset, "mask": mask}
 
 
-def build_detection_set(frames: list) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def build_detection_set(frames: list, stride: int = STRIDE) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """All views as uint8 images (N, H, W, 3) and stacked targets."""
     images, targets = [], []
     for frame in frames:
@@ -124,7 +165,7 @@ def build_detection_set(frames: list) -> tuple[np.ndarray, dict[str, np.ndarray]
             boxes = [(box, CLASSES.index(seg_label(sid))) for sid, box, _ in mask_boxes(seg[v], 4)
                      if seg_label(sid) is not None and box[3] - box[1] >= 3]
             images.append(rgb[v])
-            targets.append(detector_targets(boxes, rgb.shape[1], rgb.shape[2]))
+            targets.append(detector_targets(boxes, rgb.shape[1], rgb.shape[2], stride))
     stacked = {k: np.stack([t[k] for t in targets]) for k in targets[0]}
     return np.stack(images), stacked
 
@@ -172,6 +213,25 @@ def describe(look: tuple[str, str, str | None, str | None], rng: np.random.Gener
     return compose(shirt, trousers, rng, hat, backpack)
 
 
+def token_noise(tokens: torch.Tensor, rng: np.random.Generator, keep: set[int], p_drop: float = 0.1,
+                p_insert: float = 0.3) -> torch.Tensor:
+    """Token ids (N, T) with word noise: each id not in ``keep`` (colour and garment words) dropped with
+    ``p_drop``; with ``p_insert`` per text, 1-3 unknown-word ids inserted at random places (unseen
+    phrasings are mostly words the vocabulary does not hold)."""
+    rows = []
+    for row in tokens.tolist():
+        ids = [t for t in row if t != PAD]
+        ids = [t for t in ids if t in keep or rng.random() >= p_drop] or ids
+        if rng.random() < p_insert:
+            for _ in range(int(rng.integers(1, 4))):
+                ids.insert(int(rng.integers(len(ids) + 1)), UNK)
+        rows.append(ids)
+    out = torch.zeros(len(rows), max(len(r) for r in rows), dtype=torch.long)
+    for i, ids in enumerate(rows):
+        out[i, : len(ids)] = torch.tensor(ids)
+    return out
+
+
 def build_vocabulary(rng: np.random.Generator, crops: CropSet) -> Vocabulary:
     words = set(COLOURS) | {"hat", "cap", "backpack"}
     for _ in range(3000):
@@ -216,11 +276,19 @@ def supcon(query: torch.Tensor, keys: torch.Tensor, positive: torch.Tensor, temp
 
 def train_detector(net: DetectorNet, images: np.ndarray, targets: dict[str, np.ndarray], args: TrainArgs,
                    rng: np.random.Generator, log=print) -> None:
-    opt = torch.optim.Adam(net.parameters(), lr=args.lr)
+    frozen = [net.stem, net.deep, net.lateral, net.neck] if args.freeze_backbone else []
+    for module in frozen:
+        module.requires_grad_(False)
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=args.lr)
     n = len(images)
     steps = args.detector_epochs * max(1, n // args.batch)
+    if steps == 0:
+        net.eval()
+        return
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=steps)
     net.train()
+    for module in frozen:
+        module.eval()  # fixed BatchNorm statistics too
     t0 = time.time()
     for step in range(steps):
         idx = rng.choice(n, args.batch, replace=False)
@@ -248,16 +316,25 @@ def train_detector(net: DetectorNet, images: np.ndarray, targets: dict[str, np.n
 
 
 def train_embedders(crop_net: CropEncoder, text_net: TextEncoder, vocab: Vocabulary, crops: CropSet,
-                    args: TrainArgs, rng: np.random.Generator, log=print) -> None:
-    params = list(crop_net.parameters()) + list(text_net.parameters())
+                    args: TrainArgs, rng: np.random.Generator, log=print, train_crop: bool = True) -> None:
+    """Joint re-ID + grounding training; ``train_crop=False`` keeps ``crop_net`` fixed (eval mode) and
+    trains only the text encoder into its embedding space (grounding loss only)."""
+    params = (list(crop_net.parameters()) if train_crop else []) + list(text_net.parameters())
     opt = torch.optim.Adam(params, lr=args.lr)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.embed_steps)
     by_episode: dict[int, np.ndarray] = {}
     for e in np.unique(crops.episode):
         by_episode[int(e)] = np.nonzero(crops.episode == e)[0]
     episodes = np.array(sorted(by_episode))
-    crop_net.train()
+    keep = {vocab.index[t] for word in (*COLOURS, *UPPER, *LOWER, "hat", "cap", "backpack")
+            for t in tokenize(word) if t in vocab.index}
+    crop_net.train(train_crop)
     text_net.train()
+    fixed = None
+    if not train_crop:  # the crop encoder is fixed: embed every crop once
+        with torch.no_grad():
+            fixed = torch.cat([crop_net(crop_batch(crops.images[i:i + 256], list(crops.boxes[i:i + 256])))
+                               for i in range(0, len(crops.boxes), 256)])
     t0 = time.time()
     for step in range(args.embed_steps):
         chosen = []
@@ -267,24 +344,27 @@ def train_embedders(crop_net: CropEncoder, text_net: TextEncoder, vocab: Vocabul
                 pool = members[crops.identity[members] == ident]
                 chosen.extend(rng.choice(pool, min(2, len(pool)), replace=False))
         idx = np.array(chosen)
-        boxes = jitter_boxes(crops.boxes[idx], rng)
-        x = crop_batch([crops.images[i] for i in idx], list(boxes))
-        gain = torch.from_numpy(rng.uniform(0.85, 1.15, (len(idx), 1, 1, 1)).astype(np.float32))
-        x = (x * gain).clamp(0, 1)
-        if rng.random() < 0.5:
-            x = x.flip(-1)
-        emb = crop_net(x)
-        ident = torch.from_numpy(crops.identity[idx])
-        same = ident[:, None] == ident[None, :]
-        eye = torch.eye(len(idx), dtype=torch.bool)
-        reid = supcon(emb, emb, same, 0.1, eye)
+        if fixed is None:
+            boxes = jitter_boxes(crops.boxes[idx], rng)
+            x = crop_batch([crops.images[i] for i in idx], list(boxes))
+            gain = torch.from_numpy(rng.uniform(0.85, 1.15, (len(idx), 1, 1, 1)).astype(np.float32))
+            x = (x * gain).clamp(0, 1)
+            if rng.random() < 0.5:
+                x = x.flip(-1)
+            emb = crop_net(x)
+            ident = torch.from_numpy(crops.identity[idx])
+            same = ident[:, None] == ident[None, :]
+            reid = supcon(emb, emb, same, 0.1, torch.eye(len(idx), dtype=torch.bool))
+        else:
+            emb = fixed[torch.from_numpy(idx)]
+            reid = torch.zeros(())
         looks_in_batch = np.unique(crops.look[idx])
         texts = [describe(crops.looks[int(k)], rng) for k in looks_in_batch]
-        temb = text_net(vocab.encode(texts))
+        temb = text_net(token_noise(vocab.encode(texts), rng, keep))
         key = (lambda k: crops.looks[int(k)][:2])
         match = torch.tensor([[key(a) == key(b) for b in crops.look[idx]] for a in looks_in_batch])
         ground = supcon(temb, emb, match, 0.1) + supcon(emb, temb, match.T, 0.1)
-        loss = reid + ground
+        loss = reid + ground if train_crop else ground
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -296,25 +376,142 @@ def train_embedders(crop_net: CropEncoder, text_net: TextEncoder, vocab: Vocabul
     text_net.eval()
 
 
+def calibrate_threshold(net: DetectorNet, frames: list, target_precision: float, min_height: float = 8.0,
+                        iou_threshold: float = 0.5,
+                        grid: tuple[float, ...] = tuple(np.round(np.arange(0.1, 0.71, 0.02), 2)),
+                        fallback: float = 0.4) -> tuple[float, dict]:
+    """Lowest heatmap threshold on ``grid`` whose person precision over ``frames`` reaches ``target_precision``
+    (per view, IoU >= ``iou_threshold``, people at least ``min_height`` px tall, the evaluation's rules);
+    the best-F1 threshold when none does, ``fallback`` without frames. Returns (threshold, {t: (P, R)})."""
+    if not frames:
+        return fallback, {}
+    scored = []  # per prediction: (score, matched a big person, counts as false positive); plus truth count
+    n_truth = 0
+    net.eval()
+    for frame in frames:
+        x = torch.from_numpy(np.asarray(frame.obs["rgb"])).permute(0, 3, 1, 2).float() / 255.0
+        with torch.inference_mode():
+            found = decode(*net(x), threshold=min(grid), stride=getattr(net, "stride", STRIDE))
+        for v, dets in enumerate(found):
+            truth = [box for sid, box, _ in mask_boxes(frame.obs["segmentation"][v], 1) if seg_label(sid) == "person"]
+            tb = np.array(truth).reshape(-1, 4)
+            big = (tb[:, 3] - tb[:, 1]) >= min_height
+            n_truth += int(big.sum())
+            preds = [(box, score) for box, score, cls in dets if CLASSES[cls] == "person"]
+            if not preds:
+                continue
+            iou = box_iou(np.array([b for b, _ in preds]), tb) if len(tb) else np.zeros((len(preds), 0))
+            used = np.zeros(len(tb), bool)
+            for p in np.argsort([-sc for _, sc in preds]):
+                box, score = preds[p]
+                cand = np.where(~used, iou[p], -1.0)
+                t = int(np.argmax(cand)) if len(tb) else -1
+                if t >= 0 and cand[t] >= iou_threshold:
+                    used[t] = True
+                    scored.append((score, bool(big[t]), False))
+                elif box[3] - box[1] >= min_height and not (len(tb) and np.any((iou[p] >= iou_threshold) & ~big)):
+                    scored.append((score, False, True))
+    s = np.array(scored, dtype=float).reshape(-1, 3)
+    table = {}
+    for t in grid:
+        keep = s[:, 0] >= t
+        tp, fp = int(s[keep, 1].sum()), int(s[keep, 2].sum())
+        table[float(t)] = (tp / max(tp + fp, 1), tp / max(n_truth, 1))
+    reaching = [t for t, (p, _) in table.items() if p >= target_precision]
+    if reaching:
+        return min(reaching), table
+    f1 = {t: 2 * p * r / max(p + r, 1e-9) for t, (p, r) in table.items()}
+    return max(f1, key=f1.get), table
+
+
+def load_init(args: TrainArgs) -> dict | None:
+    """The ``init`` checkpoint's state (``weights_only``), or None."""
+    return torch.load(args.init, map_location="cpu", weights_only=True) if args.init else None
+
+
+def warm_start(net: torch.nn.Module, state: dict) -> int:
+    """Copy the tensors of ``state`` whose name and shape match ``net``'s; returns how many were copied."""
+    own = net.state_dict()
+    matched = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    own.update(matched)
+    net.load_state_dict(own)
+    return len(matched)
+
+
+def encoder_stage(args: TrainArgs, crops: CropSet, log=print) -> dict:
+    """Build the vocabulary and train the crop/text encoders; their own generators (seed, 1), so the
+    result does not depend on the detector stage or on running beside it. With ``init`` the crop
+    encoder is the init checkpoint's, kept fixed, and only the text encoder is trained."""
+    torch.manual_seed(args.seed + 1)
+    rng = np.random.default_rng([args.seed, 1])
+    vocab = build_vocabulary(rng, crops)
+    crop_net, text_net = CropEncoder(args.dim), TextEncoder(len(vocab), args.dim)
+    init = load_init(args)
+    if init is not None:
+        crop_net.load_state_dict(init["crop"])
+    train_embedders(crop_net, text_net, vocab, crops, args, rng, log, train_crop=init is None)
+    return {"crop": crop_net.state_dict(), "text": text_net.state_dict(), "vocab": list(vocab.words)}
+
+
+def _encoder_worker(args: TrainArgs, out: str) -> None:
+    """Subprocess body of ``workers=2``: the encoder stage on the cached frames, saved to ``out``."""
+    torch.set_num_threads(args.threads)
+    crops = build_crop_set(load_frames(args), args.min_height)
+    torch.save(encoder_stage(args, crops, log=lambda m: print(f"[encoders] {m}", flush=True)), out)
+
+
 def train(args: TrainArgs, log=print) -> dict:
-    """Run the whole training; returns the checkpoint dict (also saved to ``args.out``)."""
+    """Run the whole training; returns the checkpoint dict (also saved to ``args.out``).
+
+    The detector stage (seeded with ``seed``) and the encoder stage (seeded with ``(seed, 1)``) are
+    independent; ``workers=2`` runs the encoder stage in a second process at the same time (needs the
+    frame cache, written first when ``cache`` is empty) with the same result as ``workers=1``."""
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(args.seed)
     t0 = time.time()
     frames = load_frames(args)
     log(f"{len(frames)} frames ({time.time() - t0:.0f}s)")
-    images, targets = build_detection_set(frames)
-    crops = build_crop_set(frames, args.min_height)
-    log(f"{len(images)} views, {len(crops.boxes)} person crops, {len(np.unique(crops.identity))} identities")
-    detector = DetectorNet()
+    worker = tmp = None
+    if args.workers > 1:
+        import multiprocessing
+        import tempfile
+
+        tmp = tempfile.TemporaryDirectory(prefix="train-perception-")
+        if not args.cache:
+            args = replace(args, cache=str(Path(tmp.name) / "frames.pkl"))
+            with open(args.cache, "wb") as handle:
+                pickle.dump(frames, handle)
+        worker = multiprocessing.get_context("spawn").Process(
+            target=_encoder_worker, args=(args, str(Path(tmp.name) / "encoders.pt")))
+        worker.start()
+    images, targets = build_detection_set(frames, args.stride)
+    crops = None if worker is not None else build_crop_set(frames, args.min_height)
+    del frames
+    log(f"{len(images)} views")
+    detector = DetectorNet(stride=args.stride)
+    init = load_init(args)
+    if init is not None:
+        log(f"warm start: {warm_start(detector, init['detector'])} detector tensors from {args.init}")
     train_detector(detector, images, targets, args, rng, log)
-    vocab = build_vocabulary(rng, crops)
-    crop_net, text_net = CropEncoder(args.dim), TextEncoder(len(vocab), args.dim)
-    train_embedders(crop_net, text_net, vocab, crops, args, rng, log)
+    del images, targets
+    calib = load_calibration_frames(args)
+    threshold, table = calibrate_threshold(detector, calib, args.calib_precision)
+    log(f"threshold {threshold:.2f} on {len(calib)} held-out frames: precision/recall "
+        + " ".join(f"{t:.2f}:{p:.3f}/{r:.3f}" for t, (p, r) in table.items()))
+    if worker is not None:
+        worker.join()
+        if worker.exitcode != 0:
+            raise RuntimeError(f"encoder training process failed (exit code {worker.exitcode})")
+        encoders = torch.load(Path(tmp.name) / "encoders.pt", map_location="cpu", weights_only=True)
+        tmp.cleanup()
+    else:
+        log(f"{len(crops.boxes)} person crops, {len(np.unique(crops.identity))} identities")
+        encoders = encoder_stage(args, crops, log)
     checkpoint = {
-        "detector": detector.state_dict(), "crop": crop_net.state_dict(), "text": text_net.state_dict(),
-        "vocab": list(vocab.words), "config": {"dim": args.dim, "vocab_size": len(vocab)},
+        "detector": detector.state_dict(), **encoders,
+        "config": {"dim": args.dim, "vocab_size": len(encoders["vocab"]), "threshold": threshold,
+                   "stride": detector.stride},
         "args": {k: v for k, v in asdict(args).items()},
     }
     out = Path(args.out)

@@ -21,7 +21,8 @@ from comatrack.registry import register
 
 from .common import check_cameras, check_images, clean_lidar, detection_image, make_config, require
 from .language import parse_instruction
-from .networks import CLASSES, CropEncoder, DetectorNet, TextEncoder, Vocabulary, crop_batch, decode
+from .networks import (CLASSES, CropEncoder, DetectorNet, TextEncoder, Vocabulary, crop_batch, decode,
+                       fuse_batchnorm)
 from .projection import NOMINAL_HEIGHT, LidarRefiner, fuse_views, locate
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "data" / "perception_cnn.pt"
@@ -35,6 +36,8 @@ class LearnedModels:
     crop: CropEncoder
     text: TextEncoder
     vocab: Vocabulary
+    threshold: float = 0.4
+    """heatmap threshold calibrated by the training run on held-out train frames"""
 
 
 @lru_cache(maxsize=4)
@@ -47,7 +50,10 @@ def load_models(path: str | Path = DEFAULT_CHECKPOINT) -> LearnedModels:
     state = torch.load(path, map_location="cpu", weights_only=True)
     vocab = Vocabulary(list(state["vocab"])[2:])
     dim = int(state["config"]["dim"])
-    detector, crop, text = DetectorNet(), CropEncoder(dim), TextEncoder(len(vocab), dim)
+    stride = int(state["config"].get("stride", 4))  # checkpoints before the stride-2 detector: 4
+    if stride not in (2, 4):
+        raise ValueError(f"checkpoint {path} has a stride-{stride} detector; only 2 and 4 are built")
+    detector, crop, text = DetectorNet(stride=stride), CropEncoder(dim), TextEncoder(len(vocab), dim)
     detector.load_state_dict(state["detector"])
     crop.load_state_dict(state["crop"])
     text.load_state_dict(state["text"])
@@ -55,17 +61,20 @@ def load_models(path: str | Path = DEFAULT_CHECKPOINT) -> LearnedModels:
         net.eval()
         for p in net.parameters():
             p.requires_grad_(False)
-    return LearnedModels(detector, crop, text, vocab)
+    fuse_batchnorm(detector)  # inference only: BatchNorm folded into the convolutions (latency)
+    fuse_batchnorm(crop)
+    return LearnedModels(detector, crop, text, vocab, float(state["config"].get("threshold", 0.4)))
 
 
 @dataclass(frozen=True)
 class CNNDetectorConfig:
-    """``checkpoint``: path of the trained weights; ``threshold``: heatmap score to keep a peak (0.4: the best precision/recall balance on train frames);
+    """``checkpoint``: path of the trained weights; ``threshold``: heatmap score to keep a peak (None: the
+    checkpoint's, calibrated by the training run on held-out train-split frames for precision >= 0.9);
     ``fuse_distance`` (m): floor distance merging one body seen in two views; ``use_lidar``: refine range;
     ``body_radius`` (m); ``pixel_sigma`` (px): box-edge noise; ``robot_height`` (m); ``robots``."""
 
     checkpoint: str = str(DEFAULT_CHECKPOINT)
-    threshold: float = 0.4
+    threshold: float | None = None
     fuse_distance: float = 0.7
     use_lidar: bool = True
     body_radius: float = 0.2
@@ -74,7 +83,7 @@ class CNNDetectorConfig:
     robots: bool = True
 
     def __post_init__(self) -> None:
-        require(0.0 < self.threshold < 1.0, "threshold", "must be in (0, 1)")
+        require(self.threshold is None or 0.0 < self.threshold < 1.0, "threshold", "must be in (0, 1) or None")
         require(self.fuse_distance > 0, "fuse_distance", "must be > 0")
         require(self.body_radius >= 0, "body_radius", "must be >= 0")
         require(self.pixel_sigma > 0, "pixel_sigma", "must be > 0")
@@ -88,6 +97,7 @@ class CNNDetector:
     def __init__(self, config: CNNDetectorConfig | None = None, **overrides: Any) -> None:
         self.config = make_config(CNNDetectorConfig, config, overrides)
         self.models = load_models(self.config.checkpoint)
+        self.threshold = self.models.threshold if self.config.threshold is None else self.config.threshold
         self._refiner = LidarRefiner(body_radius=self.config.body_radius)
 
     def detect(self, observation: Observation) -> list[Detection]:
@@ -100,7 +110,7 @@ class CNNDetector:
             heat, size, offset = self.models.detector(x)
         lidar = clean_lidar(observation) if c.use_lidar else None
         detections = []
-        for view, found in zip(VIEWS, decode(heat, size, offset, c.threshold)):
+        for view, found in zip(VIEWS, decode(heat, size, offset, self.threshold, stride=self.models.detector.stride)):
             camera = observation.cameras[view]
             for box, score, cls in found:
                 label = CLASSES[cls]

@@ -1,8 +1,11 @@
 """Small torch networks for learned perception: a centre-heatmap detector, a crop encoder and a text encoder.
 
-Shapes: images (B, 3, H, W) float in [0, 1]; the detector predicts at stride ``STRIDE``:
-``heat`` (B, C, H/4, W/4) logits for C = 2 classes (person, robot), ``size`` (B, 2, H/4, W/4) box
-log-size ``log(w / STRIDE), log(h / STRIDE)``, ``offset`` (B, 2, H/4, W/4) sub-cell centre offset in cells.
+Shapes: images (B, 3, H, W) float in [0, 1]; the detector predicts at its ``stride`` s (4 by default,
+``STRIDE``, the shipped checkpoint's; or 2): ``heat`` (B, C, H/s, W/s) logits for C = 2 classes (person,
+robot), ``size`` (B, 2, H/s, W/s) box log-size ``log(w / s), log(h / s)``, ``offset`` (B, 2, H/s, W/s)
+sub-cell centre offset in cells. Stride 2 adds a stride-2 path for far people (3-7 px wide at 128x96,
+where half the stride-4 misses are boxes with IoU 0.1-0.5); in a 4-epoch warm start it did not yet beat
+stride 4 on held-out train frames, so it is an option, not the default.
 Crops (N, 3, CROP_H, CROP_W) float in [0, 1] -> embeddings (N, D); token ids (N, T) int64 -> (N, D);
 both L2-normalised so a dot product is the cosine similarity.
 """
@@ -29,25 +32,41 @@ def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequent
 
 
 class DetectorNet(nn.Module):
-    """Centre-heatmap detector (CenterNet-style), run on all views as one batch."""
+    """Centre-heatmap detector (CenterNet-style), run on all views as one batch.
 
-    def __init__(self, width: int = 24) -> None:
+    A small feature pyramid: stride-8 context added to stride-4 features, then (``stride=2``) added to the
+    stride-2 stem features, and the heads read the stride-``stride`` map. ``stride=4`` is the first
+    checkpoint's architecture (same layer names, no stride-2 path)."""
+
+    def __init__(self, width: int = 24, fine: int = 16, stride: int = STRIDE) -> None:
         super().__init__()
+        if stride not in (2, 4):
+            raise ValueError(f"stride must be 2 or 4, got {stride}")
+        self.stride = stride
         w = width
-        self.stem = nn.Sequential(_conv(3, 16, 2), _conv(16, w, 2), _conv(w, w))  # stride 4
+        self.stem = nn.Sequential(_conv(3, fine, 2), _conv(fine, w, 2), _conv(w, w))  # strides 2, 4, 4
         self.deep = nn.Sequential(_conv(w, 2 * w, 2), _conv(2 * w, 2 * w, dilation=2))  # stride 8
         self.lateral = nn.Conv2d(2 * w, w, 1)
         self.neck = _conv(w, w)
-        self.head = nn.Conv2d(w, len(CLASSES) + 4, 1)
+        if stride == 2:
+            self.lateral2 = nn.Conv2d(w, fine, 1)
+            self.neck2 = nn.Sequential(  # depthwise-separable: the stride-2 map is 4x the cells of stride 4
+                nn.Conv2d(fine, fine, 3, 1, 1, groups=fine, bias=False), nn.BatchNorm2d(fine), nn.ReLU(inplace=True),
+                nn.Conv2d(fine, fine, 1, bias=False), nn.BatchNorm2d(fine), nn.ReLU(inplace=True))
+        self.head = nn.Conv2d(fine if stride == 2 else w, len(CLASSES) + 4, 1)
         with torch.no_grad():
             self.head.bias[: len(CLASSES)].fill_(-4.0)
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         x = (images - 0.5) / 0.25
-        f4 = self.stem(x)
+        f2 = self.stem[0](x)
+        f4 = self.stem[2](self.stem[1](f2))
         f8 = self.deep(f4)
-        up = F.interpolate(self.lateral(f8), size=f4.shape[-2:], mode="nearest")
-        out = self.head(self.neck(f4 + up))
+        f4 = self.neck(f4 + F.interpolate(self.lateral(f8), size=f4.shape[-2:], mode="nearest"))
+        if self.stride == 4:
+            out = self.head(f4)
+        else:
+            out = self.head(self.neck2(f2 + F.interpolate(self.lateral2(f4), size=f2.shape[-2:], mode="nearest")))
         c = len(CLASSES)
         return out[:, :c], out[:, c:c + 2], out[:, c + 2:]
 
@@ -112,6 +131,22 @@ class Vocabulary:
         return out
 
 
+def fuse_batchnorm(module: nn.Module) -> nn.Module:
+    """Fold every BatchNorm2d that directly follows a Conv2d in an ``nn.Sequential`` into the convolution
+    (eval-mode inference only: same outputs up to float rounding, fewer kernels per frame). In place."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    for child in module.modules():
+        if not isinstance(child, nn.Sequential):
+            continue
+        for i in range(len(child) - 1):
+            conv, bn = child[i], child[i + 1]
+            if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+                child[i] = fuse_conv_bn_eval(conv.eval(), bn.eval())
+                child[i + 1] = nn.Identity()
+    return module
+
+
 def crop_batch(images: list[np.ndarray], boxes: list[np.ndarray]) -> torch.Tensor:
     """Crops (N, 3, CROP_H, CROP_W) float in [0, 1] of ``boxes`` (x0, y0, x1, y1) from RGB uint8 images."""
     out = np.zeros((len(boxes), CROP_H, CROP_W, 3), dtype=np.float32)
@@ -124,11 +159,13 @@ def crop_batch(images: list[np.ndarray], boxes: list[np.ndarray]) -> torch.Tenso
 
 
 def decode(heat: torch.Tensor, size: torch.Tensor, offset: torch.Tensor, threshold: float = 0.3,
-           max_per_image: int = 16, nms_iou: float = 0.5) -> list[list[tuple[np.ndarray, float, int]]]:
+           max_per_image: int = 16, nms_iou: float = 0.5,
+           stride: int = STRIDE) -> list[list[tuple[np.ndarray, float, int]]]:
     """Per image, ``(box (4,) px, score, class index)`` for heatmap peaks above ``threshold``.
 
     ``heat`` are logits (B, C, h, w); peaks are local maxima over 3x3 across classes; a box overlapping a
-    better-scored one by more than ``nms_iou`` is dropped (two peaks on one body).
+    better-scored one by more than ``nms_iou`` is dropped (two peaks on one body); ``stride``: pixels per
+    cell of the maps (the detector's ``stride``).
     """
     prob = torch.sigmoid(heat)
     best, cls = prob.max(dim=1)  # (B, h, w)
@@ -141,10 +178,10 @@ def decode(heat: torch.Tensor, size: torch.Tensor, offset: torch.Tensor, thresho
         dets = []
         for k in order.tolist():
             y, x = int(ys[k]), int(xs[k])
-            cx = (x + 0.5 + float(offset[b, 0, y, x])) * STRIDE
-            cy = (y + 0.5 + float(offset[b, 1, y, x])) * STRIDE
-            bw = float(torch.exp(size[b, 0, y, x].clamp(-3, 4))) * STRIDE
-            bh = float(torch.exp(size[b, 1, y, x].clamp(-3, 4))) * STRIDE
+            cx = (x + 0.5 + float(offset[b, 0, y, x])) * stride
+            cy = (y + 0.5 + float(offset[b, 1, y, x])) * stride
+            bw = float(torch.exp(size[b, 0, y, x].clamp(-3, 4))) * stride
+            bh = float(torch.exp(size[b, 1, y, x].clamp(-3, 4))) * stride
             box = np.array([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2])
             if all(_iou(box, kept) <= nms_iou for kept, _, _ in dets):  # peaks arrive best first
                 dets.append((box, float(scores[k]), int(cls[b, y, x])))

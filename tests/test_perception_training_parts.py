@@ -1,0 +1,165 @@
+"""Pieces of the perception training: threshold calibration, token noise, the clean augmentation grammar,
+stride-2 targets, warm start, BatchNorm folding and the checkpoint's threshold and stride (no simulator)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from comatrack.contract import SEG_PERSON_BASE
+from comatrack.learning.perception_training import calibrate_threshold, detector_targets, token_noise, warm_start
+from comatrack.perception import CNNDetector
+from comatrack.perception.language import tokenize
+from comatrack.perception.networks import STRIDE, UNK, DetectorNet, Vocabulary, fuse_batchnorm
+from comatrack.perception.phrases import compose
+
+
+class _FixedDetector(torch.nn.Module):
+    """Stands in for the detector: one person peak per view at given cells and scores."""
+
+    def __init__(self, peaks: list[tuple[int, int, float, float, float]]) -> None:
+        super().__init__()
+        self.peaks = peaks  # (cell y, cell x, score, log w, log h)
+
+    def forward(self, images: torch.Tensor):
+        b, _, h, w = images.shape
+        heat = torch.full((b, 2, h // STRIDE, w // STRIDE), -20.0)
+        size = torch.zeros((b, 2, h // STRIDE, w // STRIDE))
+        offset = torch.zeros_like(size)
+        for y, x, score, lw, lh in self.peaks:
+            heat[:, 0, y, x] = float(np.log(score / (1 - score)))
+            size[:, 0, y, x], size[:, 1, y, x] = lw, lh
+        return heat, size, offset
+
+
+def _frame(boxes: list[tuple[int, int, int, int]], height: int = 96, width: int = 128):
+    seg = np.zeros((4, height, width), np.int32)
+    for i, (x0, y0, x1, y1) in enumerate(boxes):
+        seg[:, y0:y1, x0:x1] = SEG_PERSON_BASE + i
+    return SimpleNamespace(obs={"rgb": np.zeros((4, height, width, 3), np.uint8), "segmentation": seg})
+
+
+def test_calibration_picks_the_lowest_threshold_reaching_the_precision() -> None:
+    # one person box 8x20 px centred on (40, 50); a true peak there (score 0.8) and a false one (0.3)
+    frame = _frame([(36, 40, 44, 60)])
+    cy, cx = int(50 / STRIDE), int(40 / STRIDE)
+    true_peak = (cy, cx, 0.8, float(np.log(8 / STRIDE)), float(np.log(20 / STRIDE)))
+    false_peak = (int(20 / STRIDE), int(100 / STRIDE), 0.3, float(np.log(8 / STRIDE)), float(np.log(20 / STRIDE)))
+    # the decoder puts the centre at (cell + 0.5) * STRIDE: shift the truth box to match it exactly
+    centre_x, centre_y = (cx + 0.5) * STRIDE, (cy + 0.5) * STRIDE
+    frame = _frame([(int(centre_x - 4), int(centre_y - 10), int(centre_x + 4), int(centre_y + 10))])
+    net = _FixedDetector([true_peak, false_peak])
+    threshold, table = calibrate_threshold(net, [frame], target_precision=0.9)
+    assert 0.3 < threshold <= 0.32  # the false peak is cut, the true one kept
+    p, r = table[threshold]
+    assert p == 1.0 and r == 1.0
+    assert table[0.1] == (0.5, 1.0)
+    # unreachable precision: best F1 instead (still cuts the false peak)
+    only_false = _FixedDetector([false_peak])
+    threshold, table = calibrate_threshold(only_false, [frame], target_precision=0.9)
+    assert all(p == 0.0 for p, _ in table.values())
+    assert calibrate_threshold(net, [], 0.9)[0] == 0.4
+
+
+def test_token_noise_keeps_attribute_words_and_inserts_unknowns() -> None:
+    vocab = Vocabulary(["follow", "the", "person", "in", "red", "shirt", "and", "blue", "trousers"])
+    tokens = vocab.encode(["follow the person in red shirt and blue trousers"] * 200)
+    keep = {vocab.index[w] for w in ("red", "shirt", "blue", "trousers")}
+    rng = np.random.default_rng(0)
+    noisy = token_noise(tokens, rng, keep, p_drop=0.5, p_insert=1.0)
+    for row in noisy.tolist():
+        ids = [t for t in row if t != 0]
+        kept = [t for t in ids if t in keep]
+        assert kept == [vocab.index[w] for w in ("red", "shirt", "blue", "trousers")]  # order kept
+        assert 1 <= ids.count(UNK) <= 3
+    again = token_noise(tokens, np.random.default_rng(0), keep, p_drop=0.5, p_insert=1.0)
+    assert torch.equal(noisy, again)
+    assert torch.equal(token_noise(tokens, rng, keep, p_drop=0.0, p_insert=0.0), tokens)
+
+
+def test_augmentation_grammar_never_uses_the_test_templates_words() -> None:
+    from comatrack.sim.instructions import DESCRIBED_TEMPLATES
+
+    seen_words = {w for t in DESCRIBED_TEMPLATES["seen"] for w in tokenize(t)}
+    unseen_only = {w for t in DESCRIBED_TEMPLATES["unseen"] for w in tokenize(t)} - seen_words
+    assert unseen_only  # the pools do differ
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        text = compose("red", "blue", rng, hat="white", backpack="black")
+        words = set(tokenize(text))
+        assert not words & unseen_only, text
+        assert "red" in words and "blue" in words
+
+
+def test_detector_targets_are_on_the_stride_grid() -> None:
+    box = np.array([36.0, 40.0, 44.0, 60.0])
+    t = detector_targets([(box, 0)], 96, 128)
+    assert t["heat"].shape == (2, 96 // STRIDE, 128 // STRIDE)
+    iy, ix = np.unravel_index(np.argmax(t["mask"]), t["mask"].shape)
+    assert t["heat"][0, iy, ix] == 1.0 and t["mask"].sum() == 1
+    cx = (ix + 0.5 + t["offset"][0, iy, ix]) * STRIDE
+    cy = (iy + 0.5 + t["offset"][1, iy, ix]) * STRIDE
+    assert cx == pytest.approx(40.0) and cy == pytest.approx(50.0)
+    assert np.exp(t["size"][:, iy, ix]) * STRIDE == pytest.approx([8.0, 20.0])
+
+
+def test_batchnorm_folding_keeps_the_outputs() -> None:
+    torch.manual_seed(0)
+    net = DetectorNet()
+    net.train()
+    with torch.no_grad():
+        for _ in range(2):
+            net(torch.rand(4, 3, 96, 128))
+    net.eval()
+    x = torch.rand(2, 3, 96, 128)
+    with torch.no_grad():
+        before = net(x)
+        after = fuse_batchnorm(net)(x)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())
+    for a, b in zip(before, after):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+
+
+def test_detector_strides_and_warm_start() -> None:
+    x = torch.rand(1, 3, 96, 128)
+    with torch.no_grad():
+        for stride in (2, 4):
+            heat, size, offset = DetectorNet(stride=stride).eval()(x)
+            cells = (1, 2, 96 // stride, 128 // stride)
+            assert heat.shape == size.shape == offset.shape == cells
+    with pytest.raises(ValueError, match="stride"):
+        DetectorNet(stride=3)
+    old = DetectorNet(stride=4)
+    new = DetectorNet(stride=2)
+    copied = warm_start(new, old.state_dict())
+    assert 0 < copied < len(new.state_dict())
+    torch.testing.assert_close(new.stem[0][0].weight, old.stem[0][0].weight, rtol=0, atol=0)
+
+
+def test_detector_uses_the_checkpoint_threshold_and_stride(tmp_path: Path) -> None:
+    from comatrack.perception.learned import DEFAULT_CHECKPOINT
+    from comatrack.perception.synthetic import SyntheticPerson, SyntheticScene, render
+
+    if not DEFAULT_CHECKPOINT.exists():
+        pytest.skip("no trained perception checkpoint")
+    state = torch.load(DEFAULT_CHECKPOINT, map_location="cpu", weights_only=True)
+    state["config"] = {**state["config"], "threshold": 0.37}
+    torch.save(state, tmp_path / "t.pt")
+    assert CNNDetector(checkpoint=str(tmp_path / "t.pt")).threshold == 0.37
+    assert CNNDetector(checkpoint=str(tmp_path / "t.pt"), threshold=0.6).threshold == 0.6
+    # a checkpoint of the other architecture (stride 4, the first one's) loads and decodes at its stride
+    other = 4 if state["config"].get("stride", 4) == 2 else 2
+    state["detector"] = DetectorNet(stride=other).state_dict()
+    state["config"]["stride"] = other
+    torch.save(state, tmp_path / "s.pt")
+    detector = CNNDetector(checkpoint=str(tmp_path / "s.pt"), threshold=0.01)
+    assert detector.models.detector.stride == other
+    assert isinstance(detector.detect(render(SyntheticScene(people=(SyntheticPerson(3.0, 0.0),)))), list)
+    state["config"]["stride"] = 3
+    torch.save(state, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="stride"):
+        CNNDetector(checkpoint=str(tmp_path / "bad.pt"))
