@@ -7,10 +7,14 @@ opponent robot) through each memory and prints the median and 90th-percentile wa
 Identity (``--sim SUITE``): drives ``--episodes`` episodes of a split with the privileged expert, records
 what the detector (``--detector oracle|classical|...``, hsv embedder, keyword grounder) reports each step
 with :class:`comatrack.memory.evaluation.EpisodeRecorder` (ground truth from the oracle's ``seg_id`` or,
-for other detectors, from the true people positions), replays the episodes through ``kalman`` and
-``none`` and prints the fraction of steps on the true target, identity switches per episode and belief
-position error. E.g. ``python benchmarks/memory.py --sim at --detector oracle --episodes 20`` (about 25 s an
-episode on one core). This script joins sim and stages; the memory package itself never imports sim.
+for other detectors, from the segmentation pixels under each detection's box, so a noisy floor point does
+not change who was detected; ``--radius R`` relabels by floor position within R m instead), replays the
+episodes through ``kalman`` and ``none`` and prints the fraction of steps on the true target (and the
+strict fraction, where a coasting lock counts only while the target is undetected), identity switches per
+episode and belief position error. E.g. ``python benchmarks/memory.py --sim at --detector oracle
+--episodes 20 --cache /tmp/at_oracle.npz`` (10-25 s an episode on one core; with ``--cache`` the
+recording is saved, and replayed in seconds on the next run). This script joins sim and stages; the memory
+package itself never imports sim.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import argparse
 import os
 import statistics
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -52,6 +57,27 @@ def time_memory(name: str, episode, repeats: int) -> list[float]:
     return per_step
 
 
+def box_identity(segmentation, det, min_share: float = 0.2):
+    """The person/robot segmentation id covering most of a detection's box (at least ``min_share`` of it),
+    else None: the identity of a non-oracle detection, independent of its floor-point error."""
+    from comatrack.contract import SEG_PERSON_BASE
+
+    if segmentation is None or det.box is None or det.view not in segmentation:
+        return None
+    seg = np.asarray(segmentation[det.view])
+    h, w = seg.shape
+    x0, y0, x1, y1 = det.box
+    c0, c1 = int(np.clip(np.floor(x0), 0, w)), int(np.clip(np.ceil(x1), 0, w))
+    r0, r1 = int(np.clip(np.floor(y0), 0, h)), int(np.clip(np.ceil(y1), 0, h))
+    patch = seg[r0:r1, c0:c1].ravel()
+    if patch.size == 0:
+        return None
+    ids, counts = np.unique(patch[patch >= SEG_PERSON_BASE], return_counts=True)
+    if ids.size == 0 or counts.max() < min_share * patch.size:
+        return None
+    return int(ids[np.argmax(counts)])
+
+
 def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_steps: int | None = None):
     """Expert-driven simulator episodes recorded as memory-evaluation episodes (imports sim lazily)."""
     import comatrack.perception  # noqa: F401  (registers the perception stages)
@@ -75,12 +101,11 @@ def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_st
             dets = embedder.embed(o, [d for d in raw if d.box is not None]) + [d for d in raw if d.box is None]
             scores = grounder.score(o.instruction, o, dets)
             target_xy = world_to_body(np.asarray(info["target_pose"])[:2], info["robot_pose"])
-            if detector_name == "oracle":
-                recorder.add(dets, scores, o.odometry, target_xy, key="seg_id")
-            else:
-                people = {p["seg_id"]: world_to_body(np.asarray(p["position"])[:2], info["robot_pose"])
-                          for p in info["people"]}
-                recorder.add(dets, scores, o.odometry, target_xy, people_xy=people)
+            people = {p["seg_id"]: world_to_body(np.asarray(p["position"])[:2], info["robot_pose"])
+                      for p in info["people"]}
+            if detector_name != "oracle":  # identity by the pixels under the box, not by the floor point
+                dets = [replace(d, extra={**d.extra, "seg_id": box_identity(o.segmentation, d)}) for d in dets]
+            recorder.add(dets, scores, o.odometry, target_xy, people_xy=people, key="seg_id")
             obs, _, terminated, truncated, info = env.step(expert(obs, info))
             if terminated or truncated:
                 break
@@ -91,13 +116,29 @@ def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_st
 
 
 def sim_identity(args: argparse.Namespace) -> None:
-    from comatrack.memory.evaluation import evaluate_memory
+    from comatrack.memory.evaluation import evaluate_memory, load_episodes, relabel, save_episodes
 
-    episodes = record_sim(args.sim, args.split, args.detector, args.episodes, args.max_steps)
-    print(f"{args.sim}/{args.split}, detector {args.detector}, {len(episodes)} episodes:")
+    if args.cache and os.path.exists(args.cache):
+        episodes = load_episodes(args.cache)[: args.episodes]
+        print(f"loaded {len(episodes)} recorded episodes from {args.cache}")
+    else:
+        episodes = record_sim(args.sim, args.split, args.detector, args.episodes, args.max_steps)
+        if args.cache:
+            save_episodes(args.cache, episodes)
+            print(f"saved the recorded episodes to {args.cache}")
+    if args.radius is not None and args.detector != "oracle":
+        episodes = [relabel(ep, args.radius) for ep in episodes]
+    seen = np.mean([np.mean([any(d.extra.get("gt_id") == ep.target_id for d in dets) for dets in ep.detections])
+                    for ep in episodes])
+    print(f"{args.sim}/{args.split}, detector {args.detector}, {len(episodes)} episodes "
+          f"(target detected on {seen:.1%} of steps, episode mean):")
     for name in ("kalman", "none"):
-        summary, _ = evaluate_memory(build("memory", name), episodes)
+        summary, per = evaluate_memory(build("memory", name), episodes)
         print("  " + summary.row(name))
+        if args.per_episode:
+            for k, m in enumerate(per):
+                print(f"    episode {k:3d}: steps={m.steps:4d}  correct={m.correct_fraction:6.1%}  "
+                      f"switches={m.id_switches:3d}  pos_err={m.position_error:5.2f} m")
 
 
 def main() -> None:
@@ -109,6 +150,11 @@ def main() -> None:
     parser.add_argument("--detector", default="oracle", help="registered detector for --sim")
     parser.add_argument("--episodes", type=int, default=20, help="episodes for --sim")
     parser.add_argument("--max-steps", type=int, default=None, help="episode cap for --sim (default: the episode's)")
+    parser.add_argument("--cache", default=None, help="npz of recorded --sim episodes: loaded if it exists, "
+                        "else recorded and saved there")
+    parser.add_argument("--radius", type=float, default=None, help="relabel non-oracle detections to true people "
+                        "within this radius (m) (default: the recording's 0.6 m)")
+    parser.add_argument("--per-episode", action="store_true", help="print each episode's --sim metrics")
     args = parser.parse_args()
     if args.sim:
         sim_identity(args)

@@ -39,6 +39,9 @@ class Episode:
     odometry: np.ndarray
     target_id: Hashable
     target_xy: np.ndarray | None = None
+    people_xy: Sequence[Mapping[Hashable, np.ndarray]] | None = None
+    """Per step, the true robot-frame floor point (2,) of every person by identity (optional; lets a
+    recording be relabelled with another matching radius, see :func:`relabel`)."""
 
     def __len__(self) -> int:
         return len(self.detections)
@@ -58,6 +61,9 @@ class EpisodeMetrics:
     lock_fraction: float
     """Steps with a target belief / all steps."""
     selected: tuple[Any, ...]
+    strict_fraction: float = float("nan")
+    """Like ``correct_fraction``, but a coasting belief only counts while the target is not detected: once
+    the target is detected again, a lock that does not pick it up is wrong even if it coasts on its track."""
 
 
 @dataclass(frozen=True)
@@ -70,9 +76,11 @@ class Summary:
     id_switches: float
     position_error: float
     lock_fraction: float
+    strict_fraction: float = float("nan")
 
     def row(self, name: str) -> str:
         return (f"{name:<10} episodes={self.episodes:4d}  correct={self.correct_fraction:6.1%}  "
+                f"strict={self.strict_fraction:6.1%}  "
                 f"correct(visible)={self.correct_fraction_visible:6.1%}  switches/ep={self.id_switches:5.2f}  "
                 f"pos_err={self.position_error:5.2f} m  locked={self.lock_fraction:6.1%}")
 
@@ -114,6 +122,7 @@ class EpisodeRecorder:
         self.grounding: list[np.ndarray] = []
         self.odometry: list[np.ndarray] = []
         self.target_xy: list[np.ndarray] = []
+        self.people_xy: list[dict[Hashable, np.ndarray]] = []
 
     def add(self, detections: Sequence[Detection], grounding: np.ndarray, odometry: np.ndarray,
             target_xy: np.ndarray | None = None, people_xy: Mapping[Hashable, np.ndarray] | None = None,
@@ -122,10 +131,105 @@ class EpisodeRecorder:
         self.grounding.append(np.asarray(grounding, dtype=float))
         self.odometry.append(np.asarray(odometry, dtype=float))
         self.target_xy.append(np.full(2, np.nan) if target_xy is None else np.asarray(target_xy, dtype=float))
+        self.people_xy.append({k: np.asarray(v, dtype=float) for k, v in (people_xy or {}).items()})
 
     def episode(self) -> Episode:
         return Episode(self.detections, self.grounding, np.array(self.odometry).reshape(-1, 3), self.target_id,
-                       np.array(self.target_xy).reshape(-1, 2))
+                       np.array(self.target_xy).reshape(-1, 2),
+                       self.people_xy if any(self.people_xy) else None)
+
+
+def relabel(episode: Episode, radius: float) -> Episode:
+    """The episode with every detection's ``gt_id`` re-assigned from ``episode.people_xy`` by position
+    within ``radius`` (m) (see :func:`label_detections`); unchanged when it has no people positions."""
+    if episode.people_xy is None:
+        return episode
+    dets = [label_detections(d, p, radius=radius) for d, p in zip(episode.detections, episode.people_xy)]
+    return replace(episode, detections=dets)
+
+
+_SCALARS = (int, float, str, bool, np.integer, np.floating, np.bool_)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return {"__array__": value.tolist()}
+    return value
+
+
+def _from_json(value: Any) -> Any:
+    if isinstance(value, dict) and "__array__" in value:
+        return np.asarray(value["__array__"], dtype=float)
+    return value
+
+
+def save_episodes(path: str, episodes: Sequence[Episode]) -> None:
+    """Write episodes to one ``.npz`` (numeric arrays, plus JSON strings for the labels and each detection's
+    scalar ``extra`` entries; no pickle). :func:`load_episodes` reads it back."""
+    import json
+
+    arrays: dict[str, np.ndarray] = {"count": np.array(len(episodes))}
+    for e, ep in enumerate(episodes):
+        rows = [(t, d) for t, dets in enumerate(ep.detections) for d in dets]
+        dim = max((np.asarray(d.embedding).size for _, d in rows if d.embedding is not None), default=0)
+        emb = np.full((len(rows), dim), np.nan)
+        box = np.full((len(rows), 4), np.nan)
+        xy = np.full((len(rows), 2), np.nan)
+        cov = np.full((len(rows), 2, 2), np.nan)
+        meta = []
+        for k, (t, d) in enumerate(rows):
+            if d.embedding is not None:
+                emb[k] = np.asarray(d.embedding, dtype=float).ravel()
+            if d.box is not None:
+                box[k] = np.asarray(d.box, dtype=float)
+            if d.floor_xy is not None:
+                xy[k] = np.asarray(d.floor_xy, dtype=float)
+            if d.floor_cov is not None:
+                cov[k] = np.asarray(d.floor_cov, dtype=float)
+            extra = {key: _jsonable(v) for key, v in d.extra.items()
+                     if isinstance(v, _SCALARS) or v is None or isinstance(v, np.ndarray)}
+            meta.append([t, d.view, float(d.score), d.label, d.embedding is not None, d.box is not None,
+                         d.floor_xy is not None, d.floor_cov is not None, extra])
+        people = [[[_jsonable(k), np.asarray(v, dtype=float).tolist()] for k, v in p.items()]
+                  for p in (ep.people_xy or [])]
+        header = {"steps": len(ep), "target_id": _jsonable(ep.target_id), "detections": meta,
+                  "people_xy": people if ep.people_xy is not None else None}
+        arrays.update({f"{e}_header": np.array(json.dumps(header)), f"{e}_embedding": emb, f"{e}_box": box,
+                       f"{e}_floor_xy": xy, f"{e}_floor_cov": cov, f"{e}_odometry": np.asarray(ep.odometry),
+                       f"{e}_target_xy": (np.full((len(ep), 2), np.nan) if ep.target_xy is None
+                                          else np.asarray(ep.target_xy, dtype=float)),
+                       f"{e}_grounding": (np.concatenate([np.asarray(g, dtype=float).ravel() for g in ep.grounding])
+                                          if len(ep) else np.zeros(0))})
+    np.savez_compressed(path, **arrays)
+
+
+def load_episodes(path: str) -> list[Episode]:
+    """Episodes written by :func:`save_episodes`."""
+    import json
+
+    out = []
+    with np.load(path, allow_pickle=False) as data:
+        for e in range(int(data["count"])):
+            header = json.loads(str(data[f"{e}_header"]))
+            emb, box, xy, cov = (data[f"{e}_{k}"] for k in ("embedding", "box", "floor_xy", "floor_cov"))
+            steps = header["steps"]
+            dets: list[list[Detection]] = [[] for _ in range(steps)]
+            for k, (t, view, score, label, has_e, has_b, has_xy, has_cov, extra) in enumerate(header["detections"]):
+                dets[t].append(Detection(view=view, box=box[k].copy() if has_b else None, score=score, label=label,
+                                         embedding=emb[k].copy() if has_e else None,
+                                         floor_xy=xy[k].copy() if has_xy else None,
+                                         floor_cov=cov[k].copy() if has_cov else None,
+                                         extra={key: _from_json(v) for key, v in extra.items()}))
+            flat = data[f"{e}_grounding"]
+            bounds = np.cumsum([0, *(len(d) for d in dets)])
+            grounding = [flat[a:b].copy() for a, b in zip(bounds[:-1], bounds[1:])]
+            people = header["people_xy"]
+            people_xy = None if people is None else [{k: np.asarray(v, dtype=float) for k, v in p} for p in people]
+            out.append(Episode(dets, grounding, data[f"{e}_odometry"].copy(), header["target_id"],
+                               data[f"{e}_target_xy"].copy(), people_xy))
+    return out
 
 
 def run_memory(memory: TargetMemory, episode: Episode, **reset_kwargs: Any) -> list[MemoryOutput]:
@@ -170,7 +274,7 @@ def evaluate(episode: Episode, outputs: Sequence[MemoryOutput], keep_radius: flo
     track_gt: dict[int, Any] = {}
     selected: list[Any] = []
     errors: list[float] = []
-    visible_steps = visible_correct = locked = 0
+    visible_steps = visible_correct = locked = strict = 0
     for t, (out, dets) in enumerate(zip(outputs, episode.detections)):
         gt_here = [d for d in dets if d.extra.get("gt_id") == episode.target_id]
         belief = out.target
@@ -195,6 +299,7 @@ def evaluate(episode: Episode, outputs: Sequence[MemoryOutput], keep_radius: flo
             if truth is not None and np.all(np.isfinite(truth)):
                 errors.append(float(np.linalg.norm(belief.position - truth)))
         selected.append(ident)
+        strict += int(ident == episode.target_id and (not gt_here or (belief is not None and belief.visible)))
         if gt_here:
             visible_steps += 1
             visible_correct += int(ident == episode.target_id)
@@ -210,6 +315,7 @@ def evaluate(episode: Episode, outputs: Sequence[MemoryOutput], keep_radius: flo
         position_error=float(np.mean(errors)) if errors else float("nan"),
         lock_fraction=locked / steps if steps else float("nan"),
         selected=tuple(selected),
+        strict_fraction=strict / steps if steps else float("nan"),
     )
 
 
@@ -228,6 +334,7 @@ def summarize(metrics: Iterable[EpisodeMetrics]) -> Summary:
         id_switches=mean([float(m.id_switches) for m in ms]),
         position_error=mean([m.position_error for m in ms]),
         lock_fraction=mean([m.lock_fraction for m in ms]),
+        strict_fraction=mean([m.strict_fraction for m in ms]),
     )
 
 
