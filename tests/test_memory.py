@@ -181,7 +181,7 @@ def test_turning_robot_odometry_frame(seed: int) -> None:
     frozen = type(episode)(episode.detections, episode.grounding, np.zeros_like(episode.odometry), 0,
                            episode.target_xy)
     blind = run_memory(KalmanMemory(), frozen, selection="first_in_view")
-    assert np.mean([np.linalg.norm(o.target.velocity) for o in blind[30:]]) > 1.0
+    assert evaluate(frozen, blind).position_error > 1.0
 
 
 # -- described instructions: grounding lock and re-acquisition ---------------------------------------------

@@ -59,9 +59,16 @@ def combined_cost(d2: np.ndarray, logdet: np.ndarray, app: np.ndarray, gate_chi2
     return cost
 
 
-def assign(cost: np.ndarray) -> list[tuple[int, int]]:
-    """Minimum-cost pairs (row, column) with feasible cost."""
+def assign(cost: np.ndarray, limit: np.ndarray | None = None) -> list[tuple[int, int]]:
+    """Minimum-cost pairs (row, column) with feasible cost. With ``limit`` (same shape, the cost at which a
+    pair is no better than leaving both unmatched), the pairs maximise the total gain sum(limit - cost)
+    over pairs with cost < limit, so a row may stay unmatched: without it the solver must place every row
+    and would pair a track with a poor detection just so that another track can take its good one."""
     if cost.size == 0:
         return []
-    rows, cols = linear_sum_assignment(cost)
-    return [(int(r), int(c)) for r, c in zip(rows, cols) if cost[r, c] < INFEASIBLE]
+    if limit is None:
+        rows, cols = linear_sum_assignment(cost)
+        return [(int(r), int(c)) for r, c in zip(rows, cols) if cost[r, c] < INFEASIBLE]
+    gain = np.where(cost < INFEASIBLE, np.minimum(cost - limit, 0.0), 0.0)
+    rows, cols = linear_sum_assignment(gain)
+    return [(int(r), int(c)) for r, c in zip(rows, cols) if gain[r, c] < 0.0]

@@ -62,6 +62,9 @@ class KalmanMemoryConfig:
     target, so an embedder's differences between them are noise; off by default)."""
     appearance_weight: float = 0.5
     """Weight lambda of appearance in the cost (1 - lambda) (d^2 + log det S)/gate + lambda d_app/appearance_gate."""
+    birth_density: float = 0.05
+    """Density (1/m^2) of a person newly appearing (or a false floor point) near a track: a detection may
+    only match a track whose predicted likelihood N(z; Hx, S) beats it (0: chi-square gate only)."""
     appearance_gate: float = 0.35
     """Largest cosine distance 1 - max_k <g_k, e> to a track's gallery that may match."""
     ambiguity_d2: float = 8.0
@@ -72,6 +75,22 @@ class KalmanMemoryConfig:
     """Most consecutive steps a track may be held back as ambiguous before it commits (0: never hold)."""
     ambiguity_max_unseen: int = 3
     """Only tracks seen within this many steps (or already held) can make a match ambiguous."""
+    cascade: bool = True
+    """Match confirmed tracks in order of steps unseen (DeepSORT's matching cascade) instead of all at once."""
+    rescue_distance: float = 0.5
+    """With ``cascade``: a track seen within ``rescue_max_unseen`` steps and left unmatched takes a free
+    detection within this distance (m) of its prediction, even outside the gate, before longer-coasting
+    tracks are matched (0: off)."""
+    rescue_bearing: float = 0.1
+    """A rescue also takes a free detection within this bearing (rad, seen from the robot) of the track and
+    within ``rescue_range`` times its range (floor points err mostly in range; 0: distance only)."""
+    rescue_range: float = 0.5
+    """Largest range error (fraction of the track's range) of a bearing rescue."""
+    rescue_max_unseen: int = 1
+    """Steps unseen up to which a track can be rescued (see ``rescue_distance``)."""
+    robust_d2: float = 4.0
+    """A match with d^2 above this updates with R scaled by d^2 / robust_d2, so one thrown floor point does
+    not drag the track and its velocity (heavy-tailed floor noise)."""
     gallery_size: int = 30
     """Embeddings kept per track for re-identification."""
     reid_speed: float = 1.5
@@ -107,21 +126,26 @@ class KalmanMemoryConfig:
     """Factor on identity confidence per step the target is unseen."""
     ambiguity_penalty: float = 0.15
     """Largest per-step loss of confidence when a look-alike lies inside the target's gate."""
+    reacquire_newcomers_only: bool = True
+    """Generic instruction, the locked track deleted: re-acquire only a track born after the target was last
+    seen (someone tracked while the target was seen cannot be it); until one appears there is no lock."""
     reacquire_threshold: float = 0.35
     """Identity confidence under which the lock may be re-acquired."""
 
     def __post_init__(self) -> None:
         _positive(self, "dt", "process_noise", "measurement_std", "initial_velocity_std", "gate_chi2",
-                  "appearance_gate", "reid_speed", "grounding_margin", "ambiguity_d2")
-        _non_negative(self, "min_measurement_std", "merge_distance", "grounding_tie_tol", "reid_appearance_gate")
+                  "appearance_gate", "reid_speed", "grounding_margin", "ambiguity_d2", "robust_d2")
+        _non_negative(self, "min_measurement_std", "merge_distance", "grounding_tie_tol", "reid_appearance_gate",
+                      "rescue_distance", "rescue_bearing", "rescue_range", "birth_density")
         _unit(self, "appearance_weight", "ambiguity_penalty", "reacquire_threshold")
         _unit(self, "coast_velocity_decay", "grounding_rate", "confidence_rate", "coast_confidence_decay",
               open_low=True)
         _integers(self, "gallery_size", "n_init", "max_age", "target_max_age", "window")
         _integers(self, "ambiguity_hold", "lock_settle", minimum=0)
-        _integers(self, "ambiguity_max_unseen")
-        if not isinstance(self.generic_appearance, bool):
-            raise ValueError(f"generic_appearance must be a bool, got {self.generic_appearance!r}")
+        _integers(self, "ambiguity_max_unseen", "rescue_max_unseen")
+        for name in ("generic_appearance", "cascade", "reacquire_newcomers_only"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}, got {self.selection!r}")
 

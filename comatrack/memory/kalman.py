@@ -164,7 +164,7 @@ class KalmanMemory:
             for k, d in enumerate(dets):
                 if d.embedding is not None:
                     emb[k] = np.asarray(d.embedding, dtype=float).ravel()
-        return Measurements(frame.points_to_odom(xy), R, emb, has, grounding, xy, dets)
+        return Measurements(frame.points_to_odom(xy), R, emb, has, grounding, xy, dets, frame.origin)
 
     def _belief(self, snap: _Snapshot, frame: Frame) -> TargetBelief:
         position, velocity, cov = frame.state_to_robot(snap.x, snap.P)

@@ -15,7 +15,9 @@ a gate edge; q_grounding < 1 when another detection out-scores the target's by u
 a look-alike inside the target's gate costs up to ``ambiguity_penalty`` per step; an unseen step multiplies c
 by ``coast_confidence_decay``. Under ``reacquire_threshold`` the lock is re-acquired: with grounding, by a
 visible track whose grounding EMA beats the lock's by ``grounding_margin``; in either mode, when the locked
-track is deleted, by the visible track nearest the last belief (generic) or best grounded (described).
+track is deleted, by the best grounded visible track (described) or (generic) the visible track born after the
+target was last seen that is nearest the last belief (with ``reacquire_newcomers_only=False``, any visible
+track, newcomers first).
 """
 
 from __future__ import annotations
@@ -53,6 +55,8 @@ class TargetSelector:
         self.lock_id: int | None = None
         self.confidence = 0.0
         self.last_xy: np.ndarray | None = None
+        self.last_seen_step: int | None = None
+        """Tracker step at which the locked track was last matched."""
         self.switches = 0
         self.steps = 0
 
@@ -79,6 +83,7 @@ class TargetSelector:
                 lock = self._maybe_switch(lock, visible)
         if lock is not None:
             self.last_xy = lock.x[:2].copy()
+            self.last_seen_step = lock.last_seen_step
         return lock
 
     # -- acquisition -------------------------------------------------------------------------------------
@@ -92,7 +97,14 @@ class TargetSelector:
             margin = (ranked[0].last_grounding - ranked[1].last_grounding) if len(ranked) > 1 else self.cfg.grounding_margin
             confidence = 0.5 + 0.5 * (1.0 - math.exp(-max(margin, 0.0) / self.cfg.grounding_margin))
         elif lost:
-            ranked = sorted(visible, key=lambda t: float(np.linalg.norm(t.x[:2] - self.last_xy)))
+            # a person tracked since before the target was last seen is someone else: prefer tracks born
+            # after that (the target come back), then the nearest to the last belief
+            seen = self.last_seen_step if self.last_seen_step is not None else -1
+            newcomers = [t for t in visible if t.born_step > seen]
+            if self.cfg.reacquire_newcomers_only and not newcomers:
+                self.lock_id = None
+                return None
+            ranked = sorted(visible, key=lambda t: (t.born_step <= seen, float(np.linalg.norm(t.x[:2] - self.last_xy))))
             confidence = 0.5 * self.cfg.reacquire_threshold
         else:
             ranked = sorted(visible, key=lambda t: bearing(t.detection.floor_xy))

@@ -1,7 +1,8 @@
 """Multi-object tracker over floor points in the odometry frame (one label), in the spirit of DeepSORT:
-predict, matching in stages (confirmed and coasting tracks together on a negative-log-likelihood plus
-appearance cost, then appearance re-identification of coasting tracks, then tentative tracks), update,
-births and deletions."""
+predict, matching in stages (confirmed and coasting tracks in a cascade by steps unseen on a
+negative-log-likelihood plus appearance cost, with a rescue of recently seen tracks before the long-coasting
+ones; then appearance re-identification of coasting tracks; then tentative tracks), update, births and
+deletions."""
 
 from __future__ import annotations
 
@@ -31,6 +32,8 @@ class Measurements:
     grounding: np.ndarray
     robot_xy: np.ndarray
     detections: list[Detection]
+    origin: np.ndarray | None = None
+    """(2,) the robot's position in the odometry frame (for bearing and range from the robot)."""
 
     def __len__(self) -> int:
         return len(self.detections)
@@ -74,6 +77,19 @@ class MultiObjectTracker:
         d2, logdet = mahalanobis_sq(self.tracks, meas.z, meas.R)
         app = appearance_distance(self.tracks, meas.embeddings if use_appearance else None, meas.has_embedding)
         cost = combined_cost(d2, logdet, app, cfg.gate_chi2, cfg.appearance_gate, cfg.appearance_weight)
+        if cfg.birth_density > 0:
+            # a detection is only this track's if that is likelier than a person newly appearing there:
+            # N(z; Hx, S) >= birth_density, i.e. d^2 + log det S <= -2 log(2 pi birth_density). Binds for
+            # long-coasting tracks, whose broad prediction would otherwise take a look-alike 2 m away.
+            nll_max = -2.0 * np.log(2.0 * np.pi * cfg.birth_density)
+            cost[d2 + logdet > nll_max] = INFEASIBLE
+            # the cost at which a pair is worth no more than a miss plus a birth (see ``assign``)
+            known = ~np.isnan(app)
+            limit = np.full(cost.shape, nll_max / cfg.gate_chi2)
+            limit[known] = (1.0 - cfg.appearance_weight) * nll_max / cfg.gate_chi2 + cfg.appearance_weight
+        else:
+            limit = None
+        self._limit = limit
         free = np.ones(n, dtype=bool)
 
         confirmed = [i for i, t in enumerate(self.tracks) if t.is_confirmed]
@@ -81,12 +97,14 @@ class MultiObjectTracker:
         tentative = [i for i, t in enumerate(self.tracks) if t.state is TrackState.TENTATIVE]
         # evidence accumulated while held (a sequential test): a per-row constant, so it only decides
         # between tracks contesting the same detection
-        evidence = cost + np.array([t.hold_cost for t in self.tracks])[:, None] if self.tracks else cost
+        hold = np.array([t.hold_cost for t in self.tracks])[:, None] if self.tracks else np.zeros((0, 1))
+        evidence = cost + hold if self.tracks else cost
         evidence[cost >= INFEASIBLE] = INFEASIBLE
-        matches = self._match(confirmed, evidence, free)
+        self._limit_evidence = None if limit is None else limit + hold
+        matches = self._cascade(confirmed, evidence, free, meas)
         if appearance_reid and coasting:
             matches += self._match_by_appearance(coasting, matches, meas, app, free)
-        matches += self._match(tentative, cost, free)
+        matches += self._match(tentative, cost, free, self._limit)
 
         held = self._ambiguous(matches, confirmed, evidence, cost, has_app=use_appearance and meas.embeddings is not None)
         self.rival_d2 = {}
@@ -106,7 +124,10 @@ class MultiObjectTracker:
             rival = min(d2[i, others].min(initial=np.inf), d2[claimants, j].min(initial=np.inf))
             self.rival_d2[t.id] = float(rival)
             a = None if np.isnan(app[i, j]) else float(app[i, j])
-            t.update(meas.z[j], meas.R[j], meas.detections[j], float(meas.grounding[j]), step, d2[i, j], a,
+            R = meas.R[j]
+            if d2[i, j] > cfg.robust_d2:  # heavy-tailed floor points: down-weight a surprising one (Huber-like)
+                R = R * (d2[i, j] / cfg.robust_d2)
+            t.update(meas.z[j], R, meas.detections[j], float(meas.grounding[j]), step, d2[i, j], a,
                      add_appearance=not np.isfinite(rival))
         for i, t in enumerate(self.tracks):
             if i in held:
@@ -142,7 +163,7 @@ class MultiObjectTracker:
                 if self.tracks[i].time_since_update <= cfg.ambiguity_max_unseen or self.tracks[i].ambiguous_steps}
         held: dict[int, float] = {}
         for i, j in matches:
-            if i not in live:
+            if i not in live or evidence[i, j] >= INFEASIBLE:  # not contested: a rescue outside the gate
                 continue
             for k in live:
                 if k == i or evidence[k, j] >= INFEASIBLE:
@@ -159,12 +180,61 @@ class MultiObjectTracker:
                     held[k] = cost[k, l] if l is not None else cost[k, j]
         return {i: c for i, c in held.items() if self.tracks[i].ambiguous_steps < cfg.ambiguity_hold}
 
-    @staticmethod
-    def _match(rows: list[int], cost: np.ndarray, free: np.ndarray) -> list[tuple[int, int]]:
+    def _cascade(self, confirmed: list[int], evidence: np.ndarray, free: np.ndarray,
+                 meas: Measurements) -> list[tuple[int, int]]:
+        """Match confirmed tracks in order of steps unseen (DeepSORT's matching cascade), so a long-coasting
+        track's broad prediction cannot take a detection from a track seen a moment ago. Before any track
+        unseen for longer than ``rescue_max_unseen`` steps is matched, such recently seen tracks left
+        unmatched may take a free detection within ``rescue_distance`` of their prediction (a floor point
+        thrown off by occlusion or the image edge belongs to the person just seen there, not to a track
+        that has been coasting for seconds)."""
+        cfg = self.cfg
+        if not cfg.cascade:
+            return self._match(confirmed, evidence, free, self._limit_evidence)
+        matches: list[tuple[int, int]] = []
+        unseen = {i: self.tracks[i].time_since_update for i in confirmed}
+        rescued = cfg.rescue_distance <= 0
+        for level in sorted(set(unseen.values())):
+            if not rescued and level > cfg.rescue_max_unseen:
+                matches += self._rescue(confirmed, unseen, matches, meas, free)
+                rescued = True
+            matches += self._match([i for i in confirmed if unseen[i] == level], evidence, free,
+                                   self._limit_evidence)
+        if not rescued:
+            matches += self._rescue(confirmed, unseen, matches, meas, free)
+        return matches
+
+    def _rescue(self, confirmed: list[int], unseen: dict[int, int], matches: list[tuple[int, int]],
+                meas: Measurements, free: np.ndarray) -> list[tuple[int, int]]:
+        taken = {i for i, _ in matches}
+        rows = [i for i in confirmed if i not in taken and unseen[i] <= self.cfg.rescue_max_unseen]
         cols = np.flatnonzero(free)
         if not rows or cols.size == 0:
             return []
-        pairs = assign(cost[np.ix_(rows, cols)])
+        cfg = self.cfg
+        xy = np.array([self.tracks[i].x[:2] for i in rows])
+        z = meas.z[cols]
+        dist = np.linalg.norm(z[None] - xy[:, None], axis=2)
+        ok = dist <= cfg.rescue_distance
+        if meas.origin is not None and cfg.rescue_bearing > 0:
+            # floor points err mostly in range (occlusion, lidar hitting another body), rarely in bearing
+            a, b = xy - meas.origin, z - meas.origin
+            ra, rb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+            da = np.abs(np.angle(np.exp(1j * (np.arctan2(b[:, 1], b[:, 0])[None] - np.arctan2(a[:, 1], a[:, 0])[:, None]))))
+            ok |= (da <= cfg.rescue_bearing) & (np.abs(rb[None] - ra[:, None]) <= cfg.rescue_range * ra[:, None])
+        cost = np.where(ok, dist, INFEASIBLE)
+        out = [(rows[r], int(cols[c])) for r, c in assign(cost)]
+        for _, j in out:
+            free[j] = False
+        return out
+
+    @staticmethod
+    def _match(rows: list[int], cost: np.ndarray, free: np.ndarray,
+               limit: np.ndarray | None = None) -> list[tuple[int, int]]:
+        cols = np.flatnonzero(free)
+        if not rows or cols.size == 0:
+            return []
+        pairs = assign(cost[np.ix_(rows, cols)], None if limit is None else limit[np.ix_(rows, cols)])
         out = [(rows[r], int(cols[c])) for r, c in pairs]
         for _, j in out:
             free[j] = False

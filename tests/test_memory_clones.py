@@ -1,0 +1,186 @@
+"""Failure modes of identity under look-alike clones (the AT suite), each on a synthetic stream with known
+ground truth: a thrown floor point taken by a long-coasting track, a coasting target taken by a clone that
+appears at the edge of its broad gate, re-acquisition onto someone tracked all along, an assignment forced
+to pair every track, and one outlier dragging a track. Each test also runs the memory with the fix turned
+off, so it shows the failure it guards against."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from comatrack.memory import KalmanMemory, KalmanMemoryConfig
+from comatrack.memory.association import INFEASIBLE, assign
+from comatrack.memory.evaluation import (Episode, evaluate, load_episodes, relabel, run_memory, save_episodes)
+from comatrack.memory.synthetic import Noise, Walker, appearance, line, render, static_robot
+
+SEEDS = (0, 1, 2, 3, 4)
+QUIET = Noise(position_std=0.05)
+
+
+def throw(episode: Episode, step: int, gt_id: int, offset: tuple[float, float]) -> Episode:
+    """The episode with ``gt_id``'s floor point at ``step`` moved by ``offset`` (m, robot frame)."""
+    dets = [list(d) for d in episode.detections]
+    dets[step] = [replace(d, floor_xy=d.floor_xy + np.asarray(offset)) if d.extra["gt_id"] == gt_id else d
+                  for d in dets[step]]
+    return replace(episode, detections=dets)
+
+
+def lock_matched_ids(episode: Episode, outputs) -> list[object]:
+    """Per step, the gt id of the detection the target belief was matched to (None while coasting)."""
+    out = []
+    for o, dets in zip(outputs, episode.detections):
+        b = o.target
+        hit = None
+        if b is not None and b.visible:
+            hit = next((d.extra["gt_id"] for d in dets if d.view == b.view and np.array_equal(d.box, b.box)), None)
+        out.append(hit)
+    return out
+
+
+# -- a thrown floor point near a long-coasting track ------------------------------------------------------
+def thrown_point_episode(seed: int) -> Episode:
+    """The target (first in view) walks behind a wall at step 10 and stays there; a clone stands 1 m from
+    where the target. At step 25 the clone's floor point is thrown 0.3 m toward the
+    target's coasting prediction (occlusion, image edge): outside the clone's tight gate, inside the
+    target's broad one."""
+    rng = np.random.default_rng(seed)
+    steps = 40
+    look = appearance(rng)
+    target = Walker(0, line((3.0, 0.3), (0.0, -0.3), steps), look)
+    target.visible = np.arange(steps) < 10
+    clone = Walker(1, line((3.0, -0.8), (0.0, 0.0), steps), look)
+    episode = render([target, clone], static_robot(steps), rng, target_id=0, noise=QUIET)
+    return throw(episode, 25, 1, (0.0, 0.3))
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_thrown_point_of_a_live_track_is_not_taken_by_the_coasting_target(seed: int) -> None:
+    episode = thrown_point_episode(seed)
+    outputs = run_memory(KalmanMemory(), episode, selection="first_in_view")
+    assert all(i is None for i in lock_matched_ids(episode, outputs)[10:]), "the coasting lock took the clone"
+    assert evaluate(episode, outputs).correct_fraction == 1.0
+
+
+def test_thrown_point_is_taken_without_cascade_and_rescue() -> None:
+    """The fix matters: without the cascade and the rescue the coasting target's broad gate takes the
+    clone's thrown point on most seeds."""
+    off = KalmanMemory(cascade=False, rescue_distance=0.0, birth_density=0.0)
+    taken = 0
+    for seed in SEEDS:
+        episode = thrown_point_episode(seed)
+        taken += 1 in lock_matched_ids(episode, run_memory(off, episode, selection="first_in_view"))[10:]
+    assert taken >= 3
+
+
+# -- a clone at the edge of a coasting target's gate --------------------------------------------------------
+def edge_clone_episode(seed: int) -> Episode:
+    """The target walks behind a wall for 1.8 s; 1.5 s in, an identical person steps out about 1.9 m from
+    the target's predicted position (inside the 99 % chi-square gate of the broad coasting prediction). The
+    target comes out where it was predicted 0.3 s later."""
+    rng = np.random.default_rng(seed)
+    steps = 60
+    look = appearance(rng)
+    target = Walker(0, line((4.0, 1.0), (0.0, -0.6), steps), look)
+    target.visible = np.ones(steps, dtype=bool)
+    target.visible[15:33] = False                                   # predicted near (4, -0.8) at step 30
+    clone = Walker(1, line((3.0, -2.4), (0.0, 0.0), steps), look)
+    clone.visible = np.arange(steps) >= 30
+    return render([target, clone], static_robot(steps), rng, target_id=0, noise=QUIET)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_coasting_target_is_not_reacquired_on_a_clone_at_its_gate_edge(seed: int) -> None:
+    episode = edge_clone_episode(seed)
+    outputs = run_memory(KalmanMemory(), episode, selection="first_in_view")
+    metrics = evaluate(episode, outputs)
+    assert metrics.correct_fraction == 1.0 and metrics.id_switches == 0
+    assert 1 not in lock_matched_ids(episode, outputs)
+    assert outputs[45].target.visible
+    # with the chi-square gate alone, the broad prediction takes the clone
+    off = KalmanMemory(birth_density=0.0)
+    assert evaluate(episode, run_memory(off, episode, selection="first_in_view")).correct_fraction < 0.9
+
+
+# -- re-acquisition after the locked track is deleted -------------------------------------------------------
+@pytest.mark.parametrize("seed", SEEDS)
+def test_lost_lock_is_reacquired_on_a_newcomer_not_on_someone_tracked_all_along(seed: int) -> None:
+    """The target is hidden long enough for its track to be deleted. A clone was tracked the whole time near
+    where the target vanished; the target comes back farther away. Someone seen while the target was still
+    seen cannot be the target, so the lock goes to the newcomer even though the clone is nearer."""
+    rng = np.random.default_rng(seed)
+    steps = 60
+    look = appearance(rng)
+    target = Walker(0, line((3.0, 0.2), (0.0, 0.0), steps), look)
+    target.visible = (np.arange(steps) < 5) | (np.arange(steps) >= 20)
+    target.path[20:] += np.array([0.0, -1.5])   # comes back 1.5 m to the right
+    clone = Walker(1, line((3.6, 0.8), (0.0, 0.0), steps), look)
+    episode = render([target, clone], static_robot(steps), rng, target_id=0, noise=QUIET)
+    memory = KalmanMemory(target_max_age=10)
+    outputs = run_memory(memory, episode, selection="first_in_view")
+    assert lock_matched_ids(episode, outputs)[0] == 0
+    assert all(i == 0 for i in lock_matched_ids(episode, outputs)[30:])
+
+
+# -- assignment: a track may stay unmatched ------------------------------------------------------------------
+def test_assign_with_limit_leaves_a_row_unmatched_instead_of_forcing_a_poor_pair() -> None:
+    """Track 0 fits detection 0 well and detection 1 poorly; track 1 fits detection 0 fairly and nothing
+    else. Forced to place both rows, the solver hands detection 0 to track 1 and the poor one to track 0."""
+    cost = np.array([[-5.0, -0.5],
+                     [-4.0, INFEASIBLE]])
+    assert sorted(assign(cost)) == [(0, 1), (1, 0)]
+    limit = np.full(cost.shape, 0.3)
+    assert assign(cost, limit) == [(0, 0)]
+    # a pair above its limit is never taken, even alone
+    assert assign(np.array([[0.5]]), np.array([[0.3]])) == []
+
+
+# -- one outlier does not drag the track ---------------------------------------------------------------------
+def test_one_surprising_floor_point_is_down_weighted() -> None:
+    rng = np.random.default_rng(0)
+    steps = 30
+    person = Walker(0, line((3.0, 0.0), (0.0, 0.0), steps), appearance(rng))
+    episode = throw(render([person], static_robot(steps), rng, target_id=0, noise=QUIET), 20, 0, (0.0, 0.3))
+
+    def error_after(memory: KalmanMemory) -> float:
+        out = run_memory(memory, episode, selection="first_in_view")
+        assert out[20].target.visible
+        return float(np.linalg.norm(out[20].target.position - episode.target_xy[20]))
+
+    robust, plain = error_after(KalmanMemory()), error_after(KalmanMemory(robust_d2=1e9))
+    assert robust < 0.7 * plain
+
+
+# -- recordings --------------------------------------------------------------------------------------------
+def test_episodes_round_trip_through_npz_and_relabel(tmp_path) -> None:
+    episode = edge_clone_episode(0)
+    people = [{0: np.asarray(x, dtype=float), 1: np.array([9.0, 9.0])} for x in episode.target_xy]
+    episode = replace(episode, people_xy=people)
+    path = str(tmp_path / "episodes.npz")
+    save_episodes(path, [episode, episode])
+    loaded = load_episodes(path)
+    assert len(loaded) == 2
+    back = loaded[0]
+    assert back.target_id == 0 and len(back) == len(episode)
+    np.testing.assert_array_equal(back.odometry, episode.odometry)
+    for a, b in zip(back.detections, episode.detections):
+        assert [d.extra["gt_id"] for d in a] == [d.extra["gt_id"] for d in b]
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x.floor_xy, y.floor_xy)
+            np.testing.assert_array_equal(x.embedding, y.embedding)
+            np.testing.assert_array_equal(x.box, y.box)
+    same = [o.target.position for o in run_memory(KalmanMemory(), back, selection="first_in_view")]
+    ref = [o.target.position for o in run_memory(KalmanMemory(), episode, selection="first_in_view")]
+    np.testing.assert_array_equal(np.array(same), np.array(ref))
+    # relabelling by position: the target's detections stay 0, nothing is within 0.6 m of the far person
+    labels = {d.extra["gt_id"] for dets in relabel(back, 0.6).detections for d in dets}
+    assert labels <= {0, None} and 0 in labels
+
+
+@pytest.mark.parametrize("field,value", [("birth_density", -0.1), ("rescue_distance", -0.5), ("robust_d2", 0.0), ("cascade", 1),
+                                         ("rescue_max_unseen", 0)])
+def test_invalid_new_parameters_raise(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=field):
+        KalmanMemoryConfig(**{field: value})
