@@ -222,12 +222,18 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
             finally:
                 _WORKER.pop("env").close()
         else:
-            # one BLAS/OpenMP thread per worker: workers x threads beyond the cores stalls torch stages
+            # one BLAS/OpenMP thread per worker (spawned workers read it at import): workers x threads
+            # beyond the cores stalls torch stages. The caller's environment is restored afterwards.
+            previous = os.environ.get("OMP_NUM_THREADS")
             os.environ.setdefault("OMP_NUM_THREADS", "1")
-            context = multiprocessing.get_context("spawn")
-            with context.Pool(config.workers, initializer=_init_worker, initargs=(config,)) as pool:
-                for result in pool.imap_unordered(_worker_run, todo):
-                    record(result)
+            try:
+                context = multiprocessing.get_context("spawn")
+                with context.Pool(config.workers, initializer=_init_worker, initargs=(config,)) as pool:
+                    for result in pool.imap_unordered(_worker_run, todo):
+                        record(result)
+            finally:
+                if previous is None:
+                    os.environ.pop("OMP_NUM_THREADS", None)
     if bar is not None:
         bar.close()
     records = [done[i] for i in range(total)]
