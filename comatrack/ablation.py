@@ -13,7 +13,7 @@ and the stages.
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -70,7 +70,7 @@ def one_at_a_time(values: Mapping[str, Sequence[str]]) -> list[Cell]:
         cells.append(base)
         for axis in AXES[1:]:
             for choice in values.get(axis, []):
-                cell = Cell(**{**base.__dict__, axis: choice})
+                cell = replace(base, **{axis: choice})
                 if cell not in cells:
                     cells.append(cell)
     return cells
