@@ -7,7 +7,8 @@ MPC problems come from closed-loop duel episodes on a tiny kinematic stand-in (n
 the tracker follows a walking target with the ``pursuit`` proposer through the ``mpc`` filter, an
 opponent robot starts 0.5 m ahead and wanders, walls are lidar points. Every call's first QP is
 recorded and re-solved, in episode order, by OSQP (the filter's own solver, warm-started) and by ipopt
-on the same instances (:class:`~comatrack.planning.mpc_reference.IpoptReference`), in the same run.
+on the same instances (:class:`~comatrack.planning.mpc_reference.IpoptReference`), in the same run:
+each solver in its own passes over the instances, the passes alternating (see :func:`time_solvers`).
 A second set of adversarial random instances (opponent placed on the proposed path) is timed the same
 way. Policy-like instances: the same stand-in episodes with the obstacles ``TrackingPolicy`` passes (the
 opponent belief and the 24 nearest returns of a 120-ray lidar in a room with pillars); and, with
@@ -141,24 +142,44 @@ def random_problems(rng: np.random.Generator, mpc: MPCSafetyFilter, n: int) -> l
     return out
 
 
-def time_solvers(mpc: MPCSafetyFilter, reference: IpoptReference, problems: list[Linearization]) -> dict:
+def time_solvers(mpc: MPCSafetyFilter, reference: IpoptReference, problems: list[Linearization],
+                 rounds: int = 2) -> dict:
     """Wall time (s) per instance of OSQP (parameter update + warm-started solve, the instances in order)
-    and of ipopt (warm-started at the same linearisation point), interleaved instance by instance so a
-    noisy machine loads both alike, plus their agreement."""
+    and of ipopt (warm-started at the same linearisation point), plus their agreement.
+
+    Main figures: each solver in its own pass over the instances, the passes alternating for ``rounds``
+    rounds so that machine noise loads both alike (times pooled). Also reported: one pass interleaved
+    instance by instance, where ipopt's larger working set runs between two OSQP solves and OSQP pays
+    for refilling the caches (about twice its own time on these problems)."""
     osqp_t, ipopt_t, ours, theirs = [], [], [], []
+    for round_ in range(rounds):
+        for lin in problems:
+            tick = time.perf_counter()
+            solution = mpc.solve_qp(lin)
+            osqp_t.append(time.perf_counter() - tick)
+            if round_ == 0:
+                ours.append(solution)
+        for lin in problems:
+            tick = time.perf_counter()
+            answer = reference.solve(lin)
+            ipopt_t.append(time.perf_counter() - tick)
+            if round_ == 0:
+                theirs.append(answer)
+    osqp_i, ipopt_i = [], []
     for lin in problems:
-        start = time.perf_counter()
-        ours.append(mpc.solve_qp(lin))
-        osqp_t.append(time.perf_counter() - start)
-        start = time.perf_counter()
-        theirs.append(reference.solve(lin))
-        ipopt_t.append(time.perf_counter() - start)
+        tick = time.perf_counter()
+        mpc.solve_qp(lin)
+        osqp_i.append(time.perf_counter() - tick)
+        tick = time.perf_counter()
+        reference.solve(lin)
+        ipopt_i.append(time.perf_counter() - tick)
     agree = sum(ok == (sol.status == "solved") for sol, (_, _, _, ok) in zip(ours, theirs))
     disagree = [f"{sol.status}/ipopt {'ok' if ok else 'failed'}" for sol, (_, _, _, ok) in zip(ours, theirs)
                 if ok != (sol.status == "solved")]
     diffs = [float(np.max(np.abs(sol.u - u_ref))) for sol, (u_ref, _, _, ok) in zip(ours, theirs)
              if ok and sol.status == "solved"]
-    return {"osqp": np.array(osqp_t), "ipopt": np.array(ipopt_t), "max_diff": max(diffs, default=float("nan")),
+    return {"osqp": np.array(osqp_t), "ipopt": np.array(ipopt_t), "osqp_interleaved": np.array(osqp_i),
+            "ipopt_interleaved": np.array(ipopt_i), "max_diff": max(diffs, default=float("nan")),
             "agree": agree, "disagree": disagree, "n": len(problems), "solved": len(diffs)}
 
 
@@ -280,13 +301,16 @@ def pct(values: np.ndarray, q: float) -> float:
 
 def report_mpc(name: str, result: dict) -> None:
     o, i = result["osqp"], result["ipopt"]
+    oi, ii = result["osqp_interleaved"], result["ipopt_interleaved"]
     print(f"  {name}: {result['n']} QPs ({result['solved']} feasible; OSQP and ipopt agree on feasibility "
           f"{result['agree']}/{result['n']}{' ' + str(result['disagree']) if result['disagree'] else ''}; "
           f"max |u_osqp - u_ipopt| = {result['max_diff']:.1e})")
     print(f"    OSQP   p50 {pct(o, 50):7.3f} ms   p99 {pct(o, 99):7.3f} ms")
     print(f"    ipopt  p50 {pct(i, 50):7.3f} ms   p99 {pct(i, 99):7.3f} ms")
     print(f"    ratio ipopt/OSQP: p50 {np.percentile(i, 50) / np.percentile(o, 50):6.1f}x   "
-          f"p99 {np.percentile(i, 99) / np.percentile(o, 99):6.1f}x")
+          f"p99 {np.percentile(i, 99) / np.percentile(o, 99):6.1f}x   (each solver in its own passes)")
+    print(f"    interleaved instance by instance: OSQP p50 {pct(oi, 50):.3f} ms, ipopt p50 {pct(ii, 50):.3f} ms, "
+          f"ratio p50 {np.percentile(ii, 50) / np.percentile(oi, 50):.1f}x (OSQP refills the caches ipopt evicted)")
 
 
 def flow_latency(repeats: int) -> dict:

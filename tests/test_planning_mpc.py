@@ -248,7 +248,8 @@ def test_never_raises_on_bad_input(mpc: MPCSafetyFilter, case: str) -> None:
 
 
 @pytest.mark.parametrize("field,value", [("horizon", 0), ("dt", -0.1), ("margin", -1.0), ("max_speed", (1.0, 1.0)),
-                                         ("replan_dt", 0.5), ("slack_quadratic", 0.0), ("weight_velocity", (1, 0, 1))])
+                                         ("replan_dt", 0.5), ("slack_quadratic", 0.0), ("weight_velocity", (1, 0, 1)),
+                                         ("polish_refine_iter", 1.5), ("polish_refine_iter", -1)])
 def test_config_rejects_invalid_parameters(field: str, value) -> None:
     with pytest.raises(ValueError, match=field):
         MPCConfig(**{field: value})

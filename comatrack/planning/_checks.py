@@ -24,6 +24,12 @@ def positive_int(name: str, value: int) -> None:
         raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
 
 
+def non_negative_int(name: str, value: int) -> None:
+    """Require an integer ``value >= 0``."""
+    if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
+        raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+
+
 def positive_vector(name: str, value: Sequence[float], length: int) -> None:
     """Require ``length`` finite entries, each > 0."""
     if len(value) != length or not all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in value):

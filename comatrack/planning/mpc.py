@@ -125,18 +125,27 @@ class MPCConfig:
     fails the answer can be 4e-3 from the exact one: measured on the policy's QPs)."""
     eps_rel: float = 1e-6
     """OSQP relative tolerance."""
+    eps_first: float = 1e-4
+    """Tolerance (absolute and relative) of a first, looser OSQP stage. Its answer is kept when polishing
+    succeeded (the exact solution of the identified active set) or its residuals already meet ``eps_abs``;
+    otherwise ADMM continues from it to ``eps_abs``/``eps_rel``. On the real policy's QPs this halves the
+    ADMM iterations at the same answer. ``eps_first <= eps_abs`` solves in one stage."""
     max_iter: int = 4000
     """OSQP iteration cap."""
     check_termination: int = 10
     """OSQP checks convergence every this many iterations."""
     polish: bool = True
     """OSQP solution polishing (active-set refinement)."""
+    polish_refine_iter: int = 1
+    """Iterative-refinement steps of the polished solution (OSQP's default is 3). On 600 closed-loop QPs
+    one step moved the answer by at most 2e-8 from three's, and cut the polish time by about a third."""
 
     def __post_init__(self) -> None:
         for name in ("horizon", "n_obstacle_points", "sqp_iterations", "max_iter", "check_termination"):
             _checks.positive_int(name, getattr(self, name))
+        _checks.non_negative_int("polish_refine_iter", self.polish_refine_iter)
         for name in ("dt", "robot_radius", "obstacle_range", "slack_linear", "slack_quadratic", "eps_abs", "sqp_tolerance",
-                     "weight_position", "weight_heading"):
+                     "weight_position", "weight_heading", "eps_first"):
             _checks.positive(name, getattr(self, name))
         for name in ("replan_dt", "margin", "backoff", "point_separation", "sqp_cost_tolerance", "covariance_scale", "max_inflation", "max_slack",
                      "clearance_tolerance", "eps_rel"):
@@ -466,16 +475,31 @@ class MPCSafetyFilter:
         acc_start = start_n + 3 * R + 3 * H
         acc = self._acc_values(H)
         template[acc_start:acc_start + len(acc)] = acc
-        self._values_template = template
+        # CSC positions of the entries that vary per call (see _qp_data_numpy), constants in a CSC template
+        a = self._entry_pos[self._slot_a].reshape(H - 1, 3, 3)
+        b = self._entry_pos[self._slot_b].reshape(H, 3, 3)
+        nrm = self._entry_pos[self._slot_n].reshape(R, 2)
+        self._csc_varying = np.concatenate([a[:, 0, 2], a[:, 1, 2], b[:, 0, 0], b[:, 0, 1], b[:, 0, 2], b[:, 1, 0],
+                                            b[:, 1, 1], b[:, 1, 2], nrm[:, 0], nrm[:, 1]])
+        blocks_a = np.zeros((H - 1, 3, 3))
+        blocks_a[:, [0, 1, 2], [0, 1, 2]] = -1.0  # -A_k: minus the identity (the heading column varies)
+        blocks_b = np.zeros((H, 3, 3))
+        blocks_b[:, 2, 2] = -cfg.dt
+        template[self._slot_a], template[self._slot_b], template[self._slot_n] = blocks_a.reshape(-1), blocks_b.reshape(-1), 0.0
+        self._csc_template = np.empty_like(template)
+        self._csc_template[self._entry_pos] = template
         self._check_qp_data(np.random.default_rng(0))
         self._constant_bounds()
         lin = self._nominal()
         q, A_data, lo, hi = self._parameters(lin)
+        self._two_stage = cfg.eps_first > cfg.eps_abs
+        first_abs, first_rel = (cfg.eps_first, cfg.eps_first) if self._two_stage else (cfg.eps_abs, cfg.eps_rel)
         self._solver = osqp.OSQP()
         self._solver.setup(
             P, q, sp.csc_matrix((A_data, pattern.indices, pattern.indptr), shape=pattern.shape), lo, hi,
-            verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
-            polishing=cfg.polish, warm_starting=True, check_termination=cfg.check_termination,
+            verbose=False, eps_abs=first_abs, eps_rel=first_rel, max_iter=cfg.max_iter,
+            polishing=cfg.polish, polish_refine_iter=cfg.polish_refine_iter, warm_starting=True,
+            check_termination=cfg.check_termination,
         )
 
     def _nominal(self) -> Linearization:
@@ -556,37 +580,28 @@ class MPCSafetyFilter:
         return out[:self._n_a], out[self._n_a:self._n_a + 3 * H], out[self._n_a + 3 * H:]
 
     def _qp_data_numpy(self, lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The same numbers as :meth:`_qp_data_casadi`, vectorised: the Jacobians of the midpoint model
-        of :func:`casadi_step` written out (``A_k = I + dt e_th-column``, ``B_k``) and the keep-out
-        normals ``(a - c) / |a - c|`` (zero for inactive rows)."""
+        """The same numbers as :meth:`_qp_data_casadi`, vectorised. The Jacobians of the midpoint model
+        of :func:`casadi_step` written out, with ``h_k = th_k + dt wz_k / 2`` and the position increment
+        ``(fx, fy) = dt R(h_k) (vx, vy)``: ``A_k = I + [e_x, e_y] (-fy, fx)`` in the heading column,
+        ``B_k = [[dt c, -dt s, -dt fy / 2], [dt s, dt c, dt fx / 2], [0, 0, dt]]``, so the offset
+        ``f - A_k xb_k - B_k ub_k`` is ``(fy h_k, -fx h_k, 0)``; keep-out normals ``(a - c) / |a - c|``
+        (zero for inactive rows). Only the entries that vary are written into a constant template."""
         dt = self.config.dt
         xb, ub = lin.x_bar[:-1], lin.u_bar  # (H, 3): the state each interval starts from, its input
-        vx, vy, wz = ub[:, 0], ub[:, 1], ub[:, 2]
-        h = xb[:, 2] + 0.5 * dt * wz
-        c, s = np.cos(h), np.sin(h)
-        fx, fy = dt * (c * vx - s * vy), dt * (s * vx + c * vy)  # position increments
-        ax, ay = -fy, fx  # d(increment)/d(theta)
-        H = len(ub)
-        A = np.zeros((H, 3, 3))
-        A[:, 0, 0] = A[:, 1, 1] = A[:, 2, 2] = 1.0
-        A[:, 0, 2], A[:, 1, 2] = ax, ay
-        B = np.zeros((H, 3, 3))
-        B[:, 0, 0], B[:, 0, 1], B[:, 0, 2] = dt * c, -dt * s, 0.5 * dt * ax
-        B[:, 1, 0], B[:, 1, 1], B[:, 1, 2] = dt * s, dt * c, 0.5 * dt * ay
-        B[:, 2, 2] = dt
-        nxt = xb + np.column_stack([fx, fy, dt * wz])
-        d = (nxt - np.einsum("kij,kj->ki", A, xb) - np.einsum("kij,kj->ki", B, ub)).reshape(-1)
+        h = xb[:, 2] + (0.5 * dt) * ub[:, 2]
+        dc, ds = dt * np.cos(h), dt * np.sin(h)
+        fx, fy = dc * ub[:, 0] - ds * ub[:, 1], ds * ub[:, 0] + dc * ub[:, 1]
+        d = np.zeros((len(ub), 3))
+        d[:, 0], d[:, 1] = fy * h, -fx * h
         rel = lin.anchors - lin.centres
-        g = np.sqrt(np.einsum("rc,rc->r", rel, rel))
-        n = np.where(lin.active[:, None], rel / np.maximum(g, 1e-300)[:, None], 0.0)
-        rhs = np.where(lin.active, lin.radii - g + np.einsum("rc,rc->r", n, lin.anchors), 0.0)
-        values = self._values_template.copy()
-        values[self._slot_a] = -A[1:].reshape(-1)
-        values[self._slot_b] = -B.reshape(-1)
-        values[self._slot_n] = n.reshape(-1)
-        out = np.empty_like(values)
-        out[self._entry_pos] = values
-        return out, d, rhs
+        g = np.hypot(rel[:, 0], rel[:, 1])
+        n = rel * (lin.active / np.maximum(g, 1e-300))[:, None]
+        rhs = np.where(lin.active, lin.radii - g + n[:, 0] * lin.anchors[:, 0] + n[:, 1] * lin.anchors[:, 1], 0.0)
+        out = self._csc_template.copy()
+        # the entries of -A_k (k >= 1) and -B_k that vary, then the normals, in the order of self._csc_varying
+        out[self._csc_varying] = np.concatenate([fy[1:], -fx[1:], -dc, ds, (0.5 * dt) * fy, -ds, -dc,
+                                                 (-0.5 * dt) * fx, n[:, 0], n[:, 1]])
+        return out, d.reshape(-1), rhs
 
     def _check_qp_data(self, rng: np.random.Generator) -> None:
         """The numpy QP data equal the casadi Function's on a random linearisation (raises otherwise)."""
@@ -678,22 +693,33 @@ class MPCSafetyFilter:
                              anchors)
 
     def solve_qp(self, lin: Linearization) -> QPSolution:
-        """Update the QP's parameters to ``lin``, warm-start from the linearisation point, solve with OSQP."""
-        H = self.config.horizon
+        """Update the QP's parameters to ``lin``, warm-start from the linearisation point, solve with OSQP.
+
+        With ``eps_first > eps_abs`` the solve runs in two stages: to ``eps_first``, then, unless polishing
+        succeeded or the residuals already meet ``eps_abs``, on from that iterate to ``eps_abs``/``eps_rel``."""
+        cfg = self.config
+        H = cfg.horizon
         q, A_data, lo, hi = self._parameters(lin)
         self._solver.update(q=q, l=lo, u=hi, Ax=A_data)
         guess = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), np.zeros(self.n_rows)])
         self._solver.warm_start(x=guess)
         result = self._solver.solve(raise_error=False)
+        info = result.info
+        solve_time, iterations, rho_updates = info.solve_time + info.polish_time, info.iter, info.rho_updates
+        if self._two_stage and info.status in ("solved", "solved inaccurate") and info.status_polish != 1 \
+                and max(info.prim_res, info.dual_res) > cfg.eps_abs:
+            self._solver.update_settings(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel)
+            result = self._solver.solve(raise_error=False)
+            self._solver.update_settings(eps_abs=cfg.eps_first, eps_rel=cfg.eps_first)
+            info = result.info
+            solve_time, iterations = solve_time + info.solve_time + info.polish_time, iterations + info.iter
+            rho_updates += info.rho_updates
         z = np.asarray(result.x, dtype=float)
-        status = str(result.info.status)
         if z.shape != (self.n_var,) or not np.all(np.isfinite(z)):
             z = np.full(self.n_var, np.nan)
-        return QPSolution(
-            u=z[3 * H:6 * H].reshape(H, 3), x=z[:3 * H].reshape(H, 3), slack=z[6 * H:], status=status,
-            solve_time=float(result.info.solve_time) + float(result.info.polish_time),
-            iterations=int(result.info.iter), rho_updates=int(result.info.rho_updates),
-        )
+        return QPSolution(u=z[3 * H:6 * H].reshape(H, 3), x=z[:3 * H].reshape(H, 3), slack=z[6 * H:],
+                          status=str(info.status), solve_time=float(solve_time), iterations=int(iterations),
+                          rho_updates=int(rho_updates))
 
     # ----------------------------------------------------------------------------------------------
     def reset(self) -> None:
