@@ -9,6 +9,7 @@ from comatrack.contract import MAX_SPEED, CertifiedPlan, ProposerInput, RobotSta
 from comatrack.planning.controller import VelocityController, VelocityControllerConfig
 from comatrack.planning.ibvs import IBVSConfig, IBVSProposer
 from comatrack.planning.pursuit import PursuitConfig, PursuitProposer
+from comatrack.planning.sight import segments_blocked, wall_segments
 from comatrack.registry import build
 
 
@@ -63,6 +64,58 @@ def test_pursuit_uses_the_target_velocity_and_survives_bad_beliefs() -> None:
     assert np.array_equal(PursuitProposer().propose(make([])), np.zeros((5, 3)))
 
 
+ANGLES = np.arange(120) * (2 * np.pi / 120)
+
+
+def scan(walls: list[tuple[tuple[float, float], tuple[float, float]]], max_range: float = 8.0) -> np.ndarray:
+    """Ranges (120,) of a 120-ray lidar at the origin among wall segments ``((x0, y0), (x1, y1))``."""
+    ranges = np.full(len(ANGLES), max_range)
+    for a, b in walls:
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        for i, theta in enumerate(ANGLES):
+            system = np.column_stack([[np.cos(theta), np.sin(theta)], a - b])
+            if abs(np.linalg.det(system)) > 1e-9:
+                t, u = np.linalg.solve(system, a)
+                if t > 0 and 0 <= u <= 1:
+                    ranges[i] = min(ranges[i], t)
+    return ranges
+
+
+def test_walls_join_neighbouring_returns_and_block_sight_between_rays() -> None:
+    ranges = scan([((1.0, -3.0), (1.0, 0.3))])
+    walls = wall_segments(ranges, ANGLES, 8.0)
+    assert len(walls) > 5 and np.allclose(walls[..., 0], 1.0)  # every segment lies on the wall x = 1
+    # a ray between two lidar rays, through the wall: blocked by the joined segments, not by single points
+    assert segments_blocked(np.zeros((1, 2)), np.array([[2.5, 0.05]]), walls)[0]
+    assert not segments_blocked(np.zeros((1, 2)), np.array([[0.5, 2.0]]), walls)[0]
+    # the target's own returns are not a wall
+    body = scan([((2.0, -0.2), (2.0, 0.2))])
+    assert len(wall_segments(body, ANGLES, 8.0, ignore=np.array([2.0, 0.0]), ignore_radius=0.45)) == 0
+
+
+def test_pursuit_heads_for_a_view_past_the_wall_that_hides_the_target() -> None:
+    # a wall at x = 1 from y = -3 to y = 0.3 hides a target at (2.5, 0); the way round is to the left (y > 0)
+    hidden = belief(2.5, 0.0)
+    inputs = ProposerInput((hidden,), None, scan([((1.0, -3.0), (1.0, 0.3))]), ANGLES, 8.0)
+    plain = PursuitProposer(seek_sight=False).propose(inputs)
+    assert np.allclose(plain[:, 1], 0.0)  # holds 2.25 m behind it, through the wall
+    plan = PursuitProposer().propose(inputs)
+    assert plan[-1, 1] > 0.5 and plan[-1, 0] < 1.0  # steps left toward the wall's free end, this side of it
+    assert plan[-1, 2] < 0  # still turned toward the target (to its right)
+    walls = wall_segments(inputs.lidar, ANGLES, 8.0)
+    goal = plan[-1, :2]
+    assert not segments_blocked(np.zeros((1, 2)), goal[None], walls, 0.35)[0]  # the path there is clear
+    assert not segments_blocked(goal[None], np.array([[2.05, 0.0]]), walls)[0]  # and sees the target
+
+
+def test_pursuit_with_a_clear_view_ignores_the_walls() -> None:
+    # the same wall, but the target stands in front of it: the plain pursuit plan comes back
+    inputs = ProposerInput((belief(3.0, 2.0),), None, scan([((1.0, -3.0), (1.0, 0.3))]), ANGLES, 8.0)
+    assert np.allclose(PursuitProposer().propose(inputs), PursuitProposer(seek_sight=False).propose(inputs))
+    empty = ProposerInput((belief(3.0, 0.0),), None, np.zeros(0), np.zeros(0), 8.0)
+    assert np.allclose(PursuitProposer().propose(empty), PursuitProposer(seek_sight=False).propose(empty))
+
+
 def test_ibvs_servo_signs() -> None:
     proposer = IBVSProposer(IBVSConfig(desired_height=0.4))
     size = {"image_size": (640, 480)}
@@ -88,6 +141,8 @@ def test_ibvs_without_box_turns_to_the_belief_or_stands_still() -> None:
 
 @pytest.mark.parametrize("factory,field,value", [
     (PursuitConfig, "max_speed", 0.0), (PursuitConfig, "horizon", 0), (PursuitConfig, "follow_distance", -1.0),
+    (PursuitConfig, "sight_radii", ()), (PursuitConfig, "sight_radii", (1.0, -2.0)), (PursuitConfig, "sight_bearings", 0),
+    (PursuitConfig, "path_clearance", -0.1),
     (IBVSConfig, "desired_height", 1.5), (IBVSConfig, "gain_yaw", -1.0), (IBVSConfig, "image_size", (0, 480)),
     (VelocityControllerConfig, "max_speed", (1.0, 0.0, 1.0)), (VelocityControllerConfig, "control_dt", 0.0),
 ])

@@ -1,4 +1,5 @@
-"""The ``pursuit`` proposer: a geometric follower that holds a distance behind the target."""
+"""The ``pursuit`` proposer: a geometric follower that holds a distance behind the target, and that walks
+to a place with a clear view when a wall hides the target (``seek_sight``)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from comatrack.contract import N_WAYPOINTS, WAYPOINT_DT, ProposerInput, TargetBe
 from comatrack.geometry import wrap_angle
 from comatrack.planning import _checks
 from comatrack.planning.kinematics import hold_waypoints
+from comatrack.planning.sight import segments_blocked, wall_segments
 from comatrack.registry import make_config, register
 
 
@@ -31,9 +33,30 @@ class PursuitConfig:
     """Waypoints ``H``."""
     dt: float = WAYPOINT_DT
     """Waypoint spacing (s)."""
+    seek_sight: bool = True
+    """When lidar walls cut the line of sight to the predicted target, head for the nearest reachable
+    viewpoint instead: a point ``sight_radii`` from the target with a clear view of it and a straight path
+    from the robot that keeps ``path_clearance`` from the walls (see :mod:`comatrack.planning.sight`)."""
+    sight_radii: tuple[float, ...] = (1.5, 2.25, 3.0)
+    """Distances (m) from the target at which viewpoints are tried."""
+    sight_bearings: int = 24
+    """Viewpoints per distance, evenly spaced around the target."""
+    path_clearance: float = 0.35
+    """Clearance (m) of the straight path to a viewpoint from the lidar returns."""
+    sight_clearance: float = 0.2
+    """Clearance (m) of a viewpoint's sight line from the lidar returns (a view past a wall's edge)."""
+    target_radius: float = 0.45
+    """Lidar returns within this distance (m) of the target are its own body, not walls."""
+    wall_gap: float = 0.6
+    """Neighbouring lidar returns at most this far apart (m) are joined into a wall."""
 
     def __post_init__(self) -> None:
         _checks.non_negative("follow_distance", self.follow_distance)
+        _checks.positive_int("sight_bearings", self.sight_bearings)
+        if not self.sight_radii or not all(isinstance(r, (int, float)) and r > 0 for r in self.sight_radii):
+            raise ValueError(f"sight_radii must be distances > 0, got {self.sight_radii!r}")
+        for name in ("path_clearance", "sight_clearance", "target_radius", "wall_gap"):
+            _checks.non_negative(name, getattr(self, name))
         _checks.positive("max_speed", self.max_speed)
         _checks.positive("max_yaw_rate", self.max_yaw_rate)
         _checks.positive_int("horizon", self.horizon)
@@ -53,7 +76,9 @@ def latest_usable(window: tuple[TargetBelief, ...]) -> TargetBelief | None:
 class PursuitProposer:
     """Waypoint ``k``: step toward the point ``follow_distance`` short of the predicted target on the line
     from the previous waypoint, at most ``max_speed * dt`` per step, heading turned toward the target at
-    most ``max_yaw_rate * dt`` per step. No usable target belief: stand still."""
+    most ``max_yaw_rate * dt`` per step. With ``seek_sight``, while lidar walls hide the target (predicted
+    ``H * dt`` ahead) the waypoints step toward the nearest viewpoint instead (still turning toward the
+    target). No usable target belief: stand still."""
 
     def __init__(self, config: PursuitConfig | None = None, **overrides: Any) -> None:
         self.config = make_config(PursuitConfig, config, overrides)
@@ -66,6 +91,7 @@ class PursuitProposer:
             return hold_waypoints(cfg.horizon)
         target = np.asarray(belief.position, float).reshape(2)
         velocity = np.asarray(belief.velocity, float).reshape(2) if cfg.use_velocity else np.zeros(2)
+        viewpoint = self._viewpoint(target + velocity * cfg.horizon * cfg.dt, inputs) if cfg.seek_sight else None
         out = np.zeros((cfg.horizon, 3))
         pos, heading = np.zeros(2), 0.0
         for k in range(cfg.horizon):
@@ -73,7 +99,7 @@ class PursuitProposer:
             sight = predicted - pos
             dist = float(np.linalg.norm(sight))
             if dist > 1e-9:
-                goal = predicted - cfg.follow_distance * sight / dist
+                goal = predicted - cfg.follow_distance * sight / dist if viewpoint is None else viewpoint
                 step = goal - pos
                 length = float(np.linalg.norm(step))
                 limit = cfg.max_speed * cfg.dt
@@ -83,3 +109,29 @@ class PursuitProposer:
                 heading += turn
             out[k] = (pos[0], pos[1], wrap_angle(heading))
         return out
+
+    def _viewpoint(self, target: np.ndarray, inputs: ProposerInput) -> np.ndarray | None:
+        """The nearest reachable point (2,) with a clear view of ``target`` when the robot has none; ``None``
+        when the robot sees the target, or no candidate qualifies (then the plain pursuit runs)."""
+        cfg = self.config
+        lidar, angles = np.asarray(inputs.lidar, float).reshape(-1), np.asarray(inputs.lidar_angles, float).reshape(-1)
+        if lidar.size == 0 or lidar.shape != angles.shape:
+            return None
+        walls = wall_segments(lidar, angles, inputs.lidar_max_range, cfg.wall_gap, target, cfg.target_radius)
+        distance = float(np.linalg.norm(target))
+        if distance <= cfg.target_radius:
+            return None
+        if not segments_blocked(np.zeros((1, 2)), (target * (1 - cfg.target_radius / distance))[None], walls)[0]:
+            return None
+        bearings = np.arange(cfg.sight_bearings) * (2 * np.pi / cfg.sight_bearings)
+        radii = np.repeat(np.asarray(cfg.sight_radii, float), cfg.sight_bearings)
+        ring = np.tile(np.column_stack([np.cos(bearings), np.sin(bearings)]), (len(cfg.sight_radii), 1))
+        candidates = target + radii[:, None] * ring
+        # the view is checked up to the target's body, not its centre (its own returns are not walls)
+        near_target = target + cfg.target_radius * ring
+        clear = ~segments_blocked(candidates, near_target, walls, cfg.sight_clearance)
+        clear &= ~segments_blocked(np.zeros_like(candidates), candidates, walls, cfg.path_clearance)
+        if not np.any(clear):
+            return None
+        cost = np.hypot(*candidates.T) + 0.5 * np.abs(radii - cfg.follow_distance)
+        return candidates[np.flatnonzero(clear)[np.argmin(cost[clear])]]

@@ -1,0 +1,63 @@
+"""Line of sight and free straight paths from a planar lidar scan (robot frame, metres).
+
+The scan's returns, taken in ray order, are joined into wall segments wherever two neighbouring returns
+lie at most ``max_gap`` apart, so a wall blocks a sight line even between two rays. Used by the
+``pursuit`` proposer to find a place from which a target hidden behind a corner is in view again.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def wall_segments(ranges: np.ndarray, angles: np.ndarray, max_range: float, max_gap: float = 0.6,
+                  ignore: np.ndarray | None = None, ignore_radius: float = 0.0) -> np.ndarray:
+    """Wall segments (S, 2, 2) joining neighbouring lidar returns (in ray order, wrapping around).
+
+    Rays that hit nothing (``>= max_range`` or not finite) break the chain, as do returns within
+    ``ignore_radius`` of the point ``ignore`` (2,) (e.g. the target's own body)."""
+    r = np.asarray(ranges, dtype=float).reshape(-1)
+    a = np.asarray(angles, dtype=float).reshape(-1)
+    if r.shape != a.shape:
+        raise ValueError(f"lidar ranges {r.shape} and angles {a.shape} differ in length")
+    hit = np.isfinite(r) & np.isfinite(a) & (r >= 0) & (r < max_range)
+    points = np.column_stack([np.where(hit, r, 0.0) * np.cos(a), np.where(hit, r, 0.0) * np.sin(a)])
+    if ignore is not None and ignore_radius > 0:
+        hit &= np.hypot(*(points - np.asarray(ignore, float).reshape(1, 2)).T) > ignore_radius
+    order = np.argsort(a, kind="stable")
+    points, hit = points[order], hit[order]
+    nxt = np.roll(np.arange(len(points)), -1)
+    joined = hit & hit[nxt] & (np.hypot(*(points - points[nxt]).T) <= max_gap)
+    if len(points) < 2:
+        return np.zeros((0, 2, 2))
+    return np.stack([points[joined], points[nxt][joined]], axis=1)
+
+
+def segments_blocked(starts: np.ndarray, ends: np.ndarray, walls: np.ndarray, clearance: float = 0.0) -> np.ndarray:
+    """(K,) bool: whether the segment ``starts[k] -> ends[k]`` (K, 2) crosses a wall (S, 2, 2) or passes
+    within ``clearance`` (m) of a wall segment's end points."""
+    starts, ends = np.asarray(starts, float).reshape(-1, 2), np.asarray(ends, float).reshape(-1, 2)
+    if len(walls) == 0:
+        return np.zeros(len(starts), dtype=bool)
+    p, r = starts[:, None, :], (ends - starts)[:, None, :]  # (K, 1, 2)
+    q, s = walls[None, :, 0, :], (walls[:, 1] - walls[:, 0])[None]  # (1, S, 2)
+    cross = r[..., 0] * s[..., 1] - r[..., 1] * s[..., 0]  # (K, S)
+    qp = q - p
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (qp[..., 0] * s[..., 1] - qp[..., 1] * s[..., 0]) / cross
+        u = (qp[..., 0] * r[..., 1] - qp[..., 1] * r[..., 0]) / cross
+    crossing = (np.abs(cross) > 1e-12) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    blocked = crossing.any(axis=1)
+    if clearance > 0:
+        ends_of_walls = walls.reshape(-1, 2)
+        blocked |= point_segment_distance(ends_of_walls, starts, ends).min(axis=1) < clearance
+    return blocked
+
+
+def point_segment_distance(points: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """(K, P) distance (m) from each point (P, 2) to each segment ``starts[k] -> ends[k]`` (K, 2)."""
+    seg = (ends - starts)[:, None, :]  # (K, 1, 2)
+    rel = points[None, :, :] - starts[:, None, :]  # (K, P, 2)
+    along = np.clip((rel * seg).sum(axis=-1) / np.maximum((seg * seg).sum(axis=-1), 1e-12), 0.0, 1.0)
+    gap = rel - along[..., None] * seg
+    return np.hypot(gap[..., 0], gap[..., 1])
