@@ -6,6 +6,7 @@ off, so it shows the failure it guards against."""
 
 from __future__ import annotations
 
+import copy
 from dataclasses import replace
 
 import numpy as np
@@ -195,7 +196,7 @@ def test_swap_hypothesis_commits_when_the_swapped_assignment_explains_the_detect
     # a hypothesis whose swapped filters are each other's: committing it exchanges the two tracks' states
     first, second = tracker.tracks[0], tracker.tracks[1]
     before = (first.x[:2].copy(), second.x[:2].copy())
-    h = SwapHypothesis((first.id, second.id), {first.id: (second.x.copy(), second.P.copy()), second.id: (first.x.copy(), first.P.copy())},
+    h = SwapHypothesis((first.id, second.id), {first.id: copy.deepcopy(second.kf), second.id: copy.deepcopy(first.kf)},
                        {first.id: True, second.id: True}, chosen=10.0, swapped=0.0)
     tracker._commit_swap(first, second, h)
     np.testing.assert_allclose(first.x[:2], before[1])

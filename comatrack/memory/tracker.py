@@ -6,15 +6,17 @@ deletions."""
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
+from filterpy.kalman import KalmanFilter
 
 from comatrack.contract import Detection
 from comatrack.memory.association import (INFEASIBLE, appearance_distance, assign, combined_cost,
                                           mahalanobis_sq)
 from comatrack.memory.config import KalmanMemoryConfig
-from comatrack.memory.track import MotionModel, Track, TrackState, inv2
+from comatrack.memory.track import MotionModel, Track, TrackState
 
 
 @dataclass
@@ -46,8 +48,7 @@ class SwapHypothesis:
     track since. ``chosen`` / ``swapped`` are the summed costs (combined-cost units) of both hypotheses."""
 
     pair: tuple[int, int]
-    alt: dict[int, tuple[np.ndarray, np.ndarray]]
-    """Per track id: state (4,) and covariance (4, 4) of its filter under the swap."""
+    alt: dict[int, KalmanFilter]
     seen: dict[int, bool]
     """Per track id: whether its alternative filter was updated at the last step (coast model if not)."""
     chosen: float = 0.0
@@ -227,7 +228,7 @@ class MultiObjectTracker:
             if a.id in busy or b.id in busy:
                 continue
             busy |= {a.id, b.id}
-            self.swaps.append(SwapHypothesis((a.id, b.id), {a.id: (a.x.copy(), a.P.copy()), b.id: (b.x.copy(), b.P.copy())},
+            self.swaps.append(SwapHypothesis((a.id, b.id), {a.id: copy.deepcopy(a.kf), b.id: copy.deepcopy(b.kf)},
                                              {a.id: True, b.id: True}))
 
     def _test_swaps(self, matches: list[tuple[int, int]], raw: np.ndarray, meas: Measurements,
@@ -250,41 +251,33 @@ class MultiObjectTracker:
                 j_me, j_other = col_of.get(me), col_of.get(other)
                 if j_me is not None:
                     h.chosen += raw[row[me], j_me]
-                x, P = h.alt[me]
+                kf = h.alt[me]
                 if h.steps > 1:  # opened this step from the already predicted filters
-                    F = self.model.F if h.seen[me] else self.model.F_coast
-                    x, P = F @ x, F @ P @ F.T + self.model.Q
+                    kf.predict(F=self.model.F if h.seen[me] else self.model.F_coast)
                 h.seen[me] = j_other is not None
                 if j_other is not None:
-                    cost, x, P = self._score_update(x, P, meas, j_other, None if app is None else app[row[me], j_other])
-                    h.swapped += cost
-                h.alt[me] = (x, P)
+                    h.swapped += self._score(kf, meas, j_other, None if app is None else app[row[me], j_other])
+                    kf.update(meas.z[j_other], R=meas.R[j_other])
             if h.chosen - h.swapped > margin:
                 self._commit_swap(self.tracks[row[p]], self.tracks[row[q]], h)
             elif h.swapped - h.chosen <= margin and h.steps < cfg.ambiguity_hold:
                 keep.append(h)
         self.swaps = keep
 
-    def _score_update(self, x: np.ndarray, P: np.ndarray, meas: Measurements, j: int, app: float | None
-                      ) -> tuple[float, np.ndarray, np.ndarray]:
-        """Combined cost (no gate) of detection j against a predicted state x (4,), P (4, 4), and the
-        Kalman-updated state and covariance."""
-        S = P[:2, :2] + meas.R[j]
-        Si = inv2(S)
-        y = meas.z[j] - x[:2]
-        nll = float(y @ Si @ y) + float(np.log(S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]))
+    def _score(self, kf: KalmanFilter, meas: Measurements, j: int, app: float | None) -> float:
+        """Combined cost (no gate) of detection j against a predicted filter."""
+        S = kf.P[:2, :2] + meas.R[j]
+        y = meas.z[j] - kf.x[:2, 0]
+        nll = float(y @ np.linalg.solve(S, y)) + float(np.log(np.linalg.det(S)))
         a = np.nan if app is None else app
-        cost = float(self._raw_cost(np.array([[nll]]), np.zeros((1, 1)), np.array([[a]]))[0, 0])
-        K = P[:, :2] @ Si
-        return cost, x + K @ y, P - K @ P[:2, :]
+        return float(self._raw_cost(np.array([[nll]]), np.zeros((1, 1)), np.array([[a]]))[0, 0])
 
     @staticmethod
     def _commit_swap(a: Track, b: Track, h: SwapHypothesis) -> None:
         """The swap explains the detections better: each track takes its alternative filter and the other's
         match of this step (its identity now follows the person the other track was following)."""
-        for t in (a, b):
-            x, P = h.alt[t.id]
-            t.kf.x, t.kf.P = x.reshape(4, 1).copy(), P.copy()
+        a.kf.x, a.kf.P = h.alt[a.id].x.copy(), h.alt[a.id].P.copy()
+        b.kf.x, b.kf.P = h.alt[b.id].x.copy(), h.alt[b.id].P.copy()
         for name in ("detection", "time_since_update", "last_xy", "last_seen_step", "match_d2", "match_app",
                      "last_grounding"):
             va, vb = getattr(a, name), getattr(b, name)
