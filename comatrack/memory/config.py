@@ -76,8 +76,7 @@ class KalmanMemoryConfig:
     ambiguity_max_unseen: int = 3
     """Only tracks seen within this many steps (or already held) can make a match ambiguous."""
     swap_hypotheses: bool = True
-    """Resolve an ambiguous match of two tracks that both have a detection, associated on motion alone
-    (look-alikes: generic instruction), by a deferred two-hypothesis test instead of holding both: the tracks
+    """Resolve an ambiguous match by a deferred two-hypothesis test instead of holding both tracks: the tracks
     update with the chosen assignment while copies of their filters follow the swapped one; the swap is
     committed once its summed cost beats the chosen one's by the ``ambiguity_d2`` margin within
     ``ambiguity_hold`` steps (holding lets both predictions drift while the people keep walking)."""

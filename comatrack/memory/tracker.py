@@ -131,10 +131,10 @@ class MultiObjectTracker:
         has_app = use_appearance and meas.embeddings is not None
         contested = self._contested(matches, confirmed, evidence, has_app)
         matched = {i for i, _ in matches}
-        if cfg.swap_hypotheses and not use_appearance:  # look-alikes, two tracks, two detections: test the
-            # swap; one detection (a hiding), or appearance in the cost (people who differ): hold
+        if cfg.swap_hypotheses:  # two tracks, two detections: test the swap; one detection (a hiding): hold
             swaps = [(i, k) for i, k in contested if k in matched]
             contested = [(i, k) for i, k in contested if k not in matched]
+            raw = self._raw_cost(d2, logdet, app if use_appearance else np.full_like(d2, np.nan))
             self._open_swaps(swaps)
         held = self._ambiguous(matches, contested, cost)
         self.rival_d2 = {}
@@ -159,8 +159,7 @@ class MultiObjectTracker:
                 R = R * (d2[i, j] / cfg.robust_d2)
             t.update(meas.z[j], R, meas.detections[j], float(meas.grounding[j]), step, d2[i, j], a,
                      add_appearance=not np.isfinite(rival))
-        if self.swaps:
-            raw = self._raw_cost(d2, logdet, app if use_appearance else np.full_like(d2, np.nan))
+        if cfg.swap_hypotheses:
             self._test_swaps(matches, raw, meas, app if use_appearance else None, has_app)
         for i, t in enumerate(self.tracks):
             if i in held:
