@@ -6,7 +6,6 @@ off, so it shows the failure it guards against."""
 
 from __future__ import annotations
 
-import copy
 from dataclasses import replace
 
 import numpy as np
@@ -15,7 +14,6 @@ import pytest
 from comatrack.memory import KalmanMemory, KalmanMemoryConfig
 from comatrack.memory.association import INFEASIBLE, assign
 from comatrack.memory.evaluation import (Episode, evaluate, load_episodes, relabel, run_memory, save_episodes)
-from comatrack.memory.tracker import SwapHypothesis
 from comatrack.memory.synthetic import Noise, Walker, appearance, line, render, static_robot
 
 SEEDS = (0, 1, 2, 3, 4)
@@ -155,55 +153,6 @@ def test_one_surprising_floor_point_is_down_weighted() -> None:
     assert robust < 0.7 * plain
 
 
-# -- a look-alike joins the target as it stops: the swap hypothesis ----------------------------------------
-def joining_clone_episode(seed: int) -> Episode:
-    """The target walks +x at 0.8 m/s and stops at step 25; a clone comes in diagonally, reaches the target's
-    line at step 27 and walks on along it. Around the meeting both matches are ambiguous; holding both tracks
-    lets the target's prediction run on with the clone (the target has stopped) so they swap afterwards."""
-    rng = np.random.default_rng(seed)
-    steps = 60
-    look = appearance(rng)
-    target_path = line((2.0, 0.0), (0.8, 0.0), steps)
-    target_path[25:] = target_path[25]
-    clone_path = line((2.0, 3.0), (0.8, -1.0), steps)
-    clone_path[27:] = clone_path[27] + np.outer(np.arange(steps - 27) * 0.1, (0.8, 0.0))
-    walkers = [Walker(0, target_path, look), Walker(1, clone_path, look)]
-    return render(walkers, static_robot(steps), rng, target_id=0, noise=Noise(position_std=0.12))
-
-
-@pytest.mark.parametrize("seed", (1, 3, 5, 7))
-def test_ambiguous_match_is_resolved_by_a_swap_hypothesis_not_a_hold(seed: int) -> None:
-    episode = joining_clone_episode(seed)
-
-    def correct(**overrides: object) -> float:
-        return evaluate(episode, run_memory(KalmanMemory(**overrides), episode, selection="first_in_view")).correct_fraction
-
-    assert correct() == 1.0
-    assert correct(swap_hypotheses=False) < 0.8
-
-
-def test_swap_hypothesis_commits_when_the_swapped_assignment_explains_the_detections() -> None:
-    """Committing a swap gives each track its alternative filter (and the other's match of the step)."""
-    rng = np.random.default_rng(0)
-    steps = 30
-    look = appearance(rng)
-    a = Walker(0, line((3.0, 1.0), (0.0, -1.0), steps), look)
-    b = Walker(1, line((3.3, -1.0), (0.0, 1.0), steps), look)
-    episode = render([a, b], static_robot(steps), rng, target_id=0, noise=Noise(position_std=0.05))
-    memory = KalmanMemory()
-    run_memory(memory, episode, selection="first_in_view")
-    tracker = memory.people
-    # a hypothesis whose swapped filters are each other's: committing it exchanges the two tracks' states
-    first, second = tracker.tracks[0], tracker.tracks[1]
-    before = (first.x[:2].copy(), second.x[:2].copy())
-    h = SwapHypothesis((first.id, second.id), {first.id: copy.deepcopy(second.kf), second.id: copy.deepcopy(first.kf)},
-                       {first.id: True, second.id: True}, chosen=10.0, swapped=0.0)
-    tracker._commit_swap(first, second, h)
-    np.testing.assert_allclose(first.x[:2], before[1])
-    np.testing.assert_allclose(second.x[:2], before[0])
-    assert first.swaps == second.swaps == 1
-
-
 # -- recordings --------------------------------------------------------------------------------------------
 def test_episodes_round_trip_through_npz_and_relabel(tmp_path) -> None:
     episode = edge_clone_episode(0)
@@ -231,7 +180,7 @@ def test_episodes_round_trip_through_npz_and_relabel(tmp_path) -> None:
 
 
 @pytest.mark.parametrize("field,value", [("birth_density", -0.1), ("rescue_distance", -0.5), ("robust_d2", 0.0), ("cascade", 1),
-                                         ("rescue_max_unseen", 0), ("swap_hypotheses", 1)])
+                                         ("rescue_max_unseen", 0)])
 def test_invalid_new_parameters_raise(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):
         KalmanMemoryConfig(**{field: value})

@@ -75,11 +75,6 @@ class KalmanMemoryConfig:
     """Most consecutive steps a track may be held back as ambiguous before it commits (0: never hold)."""
     ambiguity_max_unseen: int = 3
     """Only tracks seen within this many steps (or already held) can make a match ambiguous."""
-    swap_hypotheses: bool = True
-    """Resolve an ambiguous match by a deferred two-hypothesis test instead of holding both tracks: the tracks
-    update with the chosen assignment while copies of their filters follow the swapped one; the swap is
-    committed once its summed cost beats the chosen one's by the ``ambiguity_d2`` margin within
-    ``ambiguity_hold`` steps (holding lets both predictions drift while the people keep walking)."""
     cascade: bool = True
     """Match confirmed tracks in order of steps unseen (DeepSORT's matching cascade) instead of all at once."""
     rescue_distance: float = 0.5
@@ -148,7 +143,7 @@ class KalmanMemoryConfig:
         _integers(self, "gallery_size", "n_init", "max_age", "target_max_age", "window")
         _integers(self, "ambiguity_hold", "lock_settle", minimum=0)
         _integers(self, "ambiguity_max_unseen", "rescue_max_unseen")
-        for name in ("generic_appearance", "cascade", "reacquire_newcomers_only", "swap_hypotheses"):
+        for name in ("generic_appearance", "cascade", "reacquire_newcomers_only"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
         if self.selection not in SELECTIONS:

@@ -95,8 +95,6 @@ class Track:
         """Consecutive steps the match was held back as ambiguous (see ``MultiObjectTracker``)."""
         self.hold_cost = 0.0
         """Sum of the costs of the contested detections over those steps (the evidence so far)."""
-        self.swaps = 0
-        """Times a swap hypothesis was committed on this track (see ``MultiObjectTracker``)."""
         self._gallery = np.zeros((cfg.gallery_size, 0))
         self._gallery_n = 0
         self._gallery_next = 0

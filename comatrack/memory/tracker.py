@@ -6,11 +6,9 @@ deletions."""
 
 from __future__ import annotations
 
-import copy
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from comatrack.contract import Detection
 from comatrack.memory.association import (INFEASIBLE, appearance_distance, assign, combined_cost,
@@ -41,23 +39,6 @@ class Measurements:
         return len(self.detections)
 
 
-@dataclass
-class SwapHypothesis:
-    """The alternative to an ambiguous assignment of two tracks (ids ``pair``): copies of their filters as if
-    each had taken the other's detection, scored on the detections the chosen assignment gives the other
-    track since. ``chosen`` / ``swapped`` are the summed costs (combined-cost units) of both hypotheses."""
-
-    pair: tuple[int, int]
-    alt: dict[int, KalmanFilter]
-    seen: dict[int, bool]
-    """Per track id: whether its alternative filter was updated at the last step (coast model if not)."""
-    chosen: float = 0.0
-    swapped: float = 0.0
-    steps: int = 0
-    detections: dict[int, int | None] = field(default_factory=dict)
-    """Per track id: the detection index the chosen assignment gave it this step (None: missed)."""
-
-
 class MultiObjectTracker:
     """Tracks of one label. ``step`` runs one predict/associate/update cycle and returns the live tracks."""
 
@@ -68,8 +49,6 @@ class MultiObjectTracker:
         self.tracks: list[Track] = []
         self._next_id = 0
         self._id_offset = {"person": 0, "robot": 100000}.get(label, 200000)
-        self.swaps: list[SwapHypothesis] = []
-        """Open swap hypotheses (``swap_hypotheses``), at most one per track."""
         self.rival_d2: dict[int, float] = {}
         """Per matched track id: smallest d^2 of another look-alike detection inside its gate, or of another
         confirmed track to its detection (inf if none): how ambiguous its match was."""
@@ -78,7 +57,6 @@ class MultiObjectTracker:
         self.tracks = []
         self._next_id = 0
         self.rival_d2 = {}
-        self.swaps = []
 
     def track(self, track_id: int) -> Track | None:
         for t in self.tracks:
@@ -128,15 +106,7 @@ class MultiObjectTracker:
             matches += self._match_by_appearance(coasting, matches, meas, app, free)
         matches += self._match(tentative, cost, free, self._limit)
 
-        has_app = use_appearance and meas.embeddings is not None
-        contested = self._contested(matches, confirmed, evidence, has_app)
-        matched = {i for i, _ in matches}
-        if cfg.swap_hypotheses:  # two tracks, two detections: test the swap; one detection (a hiding): hold
-            swaps = [(i, k) for i, k in contested if k in matched]
-            contested = [(i, k) for i, k in contested if k not in matched]
-            raw = self._raw_cost(d2, logdet, app if use_appearance else np.full_like(d2, np.nan))
-            self._open_swaps(swaps)
-        held = self._ambiguous(matches, contested, cost)
+        held = self._ambiguous(matches, confirmed, evidence, cost, has_app=use_appearance and meas.embeddings is not None)
         self.rival_d2 = {}
         similar = np.isnan(app) | (app <= cfg.appearance_gate)
         in_gate = (d2 <= cfg.gate_chi2) & similar
@@ -159,8 +129,6 @@ class MultiObjectTracker:
                 R = R * (d2[i, j] / cfg.robust_d2)
             t.update(meas.z[j], R, meas.detections[j], float(meas.grounding[j]), step, d2[i, j], a,
                      add_appearance=not np.isfinite(rival))
-        if cfg.swap_hypotheses:
-            self._test_swaps(matches, raw, meas, app if use_appearance else None, has_app)
         for i, t in enumerate(self.tracks):
             if i in held:
                 t.ambiguous_steps += 1
@@ -177,21 +145,23 @@ class MultiObjectTracker:
         self.tracks = [t for t in self.tracks if t.state is not TrackState.DELETED]
         return self.tracks
 
-    def _contested(self, matches: list[tuple[int, int]], confirmed: list[int], evidence: np.ndarray,
-                   has_app: bool) -> list[tuple[int, int]]:
-        """Pairs (i, k) of confirmed, recently seen tracks whose assignment this step is a near-tie with a
-        swap (two look-alikes at one spot, or one hiding the other): i is matched, and giving its detection
-        to k (and k's, if any, to i) costs less than the ``ambiguity_d2`` margin more."""
+    def _ambiguous(self, matches: list[tuple[int, int]], confirmed: list[int], evidence: np.ndarray,
+                   cost: np.ndarray, has_app: bool) -> dict[int, float]:
+        """Confirmed tracks whose assignment this step is a near-tie with a swap (two look-alikes at one
+        spot, or one hiding the other), mapped to this step's cost of the contested detection. They coast
+        instead of committing and add that cost to their ``hold_cost`` until the accumulated evidence
+        separates them by ``ambiguity_d2`` or ``ambiguity_hold`` steps pass, so a crossing does not hand
+        one's detections to the other."""
         cfg = self.cfg
         if cfg.ambiguity_hold == 0 or len(confirmed) < 2:
-            return []
-        margin = self._margin(has_app)
+            return {}
+        margin = cfg.ambiguity_d2 / cfg.gate_chi2 * ((1.0 - cfg.appearance_weight) if has_app else 1.0)
         col_of = {i: j for i, j in matches}
         # only recently seen (or already held) tracks can contest: an old coasting track whose broad
         # prediction drifts over a well-tracked person must not freeze that person's track
         live = {i for i in confirmed
                 if self.tracks[i].time_since_update <= cfg.ambiguity_max_unseen or self.tracks[i].ambiguous_steps}
-        pairs: list[tuple[int, int]] = []
+        held: dict[int, float] = {}
         for i, j in matches:
             if i not in live or evidence[i, j] >= INFEASIBLE:  # not contested: a rescue outside the gate
                 continue
@@ -206,103 +176,9 @@ class MultiObjectTracker:
                 else:
                     continue
                 if gap < margin:
-                    pairs.append((i, k))
-        return pairs
-
-    # -- swap hypotheses ---------------------------------------------------------------------------------
-    def _raw_cost(self, d2: np.ndarray, logdet: np.ndarray, app: np.ndarray) -> np.ndarray:
-        """The combined cost (T, N) without gates (a hypothesis is scored on whatever it is given)."""
-        cfg = self.cfg
-        out = (d2 + logdet) / cfg.gate_chi2
-        known = ~np.isnan(app)
-        out[known] = (1.0 - cfg.appearance_weight) * out[known] + cfg.appearance_weight * app[known] / cfg.appearance_gate
-        return out
-
-    def _open_swaps(self, contested: list[tuple[int, int]]) -> None:
-        """Start a swap hypothesis for each contested pair of tracks not already in one, from their
-        predicted (not yet updated) filters; its first step is scored in ``_test_swaps``."""
-        busy = {tid for h in self.swaps for tid in h.pair}
-        for i, k in contested:
-            a, b = self.tracks[i], self.tracks[k]
-            if a.id in busy or b.id in busy:
-                continue
-            busy |= {a.id, b.id}
-            self.swaps.append(SwapHypothesis((a.id, b.id), {a.id: copy.deepcopy(a.kf), b.id: copy.deepcopy(b.kf)},
-                                             {a.id: True, b.id: True}))
-
-    def _test_swaps(self, matches: list[tuple[int, int]], raw: np.ndarray, meas: Measurements,
-                    app: np.ndarray | None, has_app: bool) -> None:
-        """Advance every open swap hypothesis by this step's (already applied) chosen assignment: the
-        alternative filters take each other's detections; commit the swap when its summed cost beats the
-        chosen one's by the margin, drop it when the chosen one wins by the margin or after
-        ``ambiguity_hold`` steps or when a track is gone."""
-        cfg = self.cfg
-        row = {t.id: i for i, t in enumerate(self.tracks)}
-        col_of = {self.tracks[i].id: j for i, j in matches}
-        margin = self._margin(has_app)
-        keep: list[SwapHypothesis] = []
-        for h in self.swaps:
-            p, q = h.pair
-            if p not in row or q not in row:
-                continue
-            h.steps += 1
-            for me, other in ((p, q), (q, p)):
-                j_me, j_other = col_of.get(me), col_of.get(other)
-                if j_me is not None:
-                    h.chosen += raw[row[me], j_me]
-                kf = h.alt[me]
-                if h.steps > 1:  # opened this step from the already predicted filters
-                    kf.predict(F=self.model.F if h.seen[me] else self.model.F_coast)
-                h.seen[me] = j_other is not None
-                if j_other is not None:
-                    h.swapped += self._score(kf, meas, j_other, None if app is None else app[row[me], j_other])
-                    kf.update(meas.z[j_other], R=meas.R[j_other])
-            if h.chosen - h.swapped > margin:
-                self._commit_swap(self.tracks[row[p]], self.tracks[row[q]], h)
-            elif h.swapped - h.chosen <= margin and h.steps < cfg.ambiguity_hold:
-                keep.append(h)
-        self.swaps = keep
-
-    def _score(self, kf: KalmanFilter, meas: Measurements, j: int, app: float | None) -> float:
-        """Combined cost (no gate) of detection j against a predicted filter."""
-        S = kf.P[:2, :2] + meas.R[j]
-        y = meas.z[j] - kf.x[:2, 0]
-        nll = float(y @ np.linalg.solve(S, y)) + float(np.log(np.linalg.det(S)))
-        a = np.nan if app is None else app
-        return float(self._raw_cost(np.array([[nll]]), np.zeros((1, 1)), np.array([[a]]))[0, 0])
-
-    @staticmethod
-    def _commit_swap(a: Track, b: Track, h: SwapHypothesis) -> None:
-        """The swap explains the detections better: each track takes its alternative filter and the other's
-        match of this step (its identity now follows the person the other track was following)."""
-        a.kf.x, a.kf.P = h.alt[a.id].x.copy(), h.alt[a.id].P.copy()
-        b.kf.x, b.kf.P = h.alt[b.id].x.copy(), h.alt[b.id].P.copy()
-        for name in ("detection", "time_since_update", "last_xy", "last_seen_step", "match_d2", "match_app",
-                     "last_grounding"):
-            va, vb = getattr(a, name), getattr(b, name)
-            setattr(a, name, vb)
-            setattr(b, name, va)
-        a.swaps += 1
-        b.swaps += 1
-
-    def _margin(self, has_app: bool) -> float:
-        """``ambiguity_d2`` in units of the combined cost."""
-        cfg = self.cfg
-        return cfg.ambiguity_d2 / cfg.gate_chi2 * ((1.0 - cfg.appearance_weight) if has_app else 1.0)
-
-    def _ambiguous(self, matches: list[tuple[int, int]], contested: list[tuple[int, int]],
-                   cost: np.ndarray) -> dict[int, float]:
-        """The tracks of the contested pairs to hold, mapped to this step's cost of their contested
-        detection (all pairs with ``swap_hypotheses=False``, else those where one track has no detection,
-        one person hiding the other). They coast instead of committing and add that cost to their
-        ``hold_cost`` until the accumulated evidence separates them by ``ambiguity_d2`` or
-        ``ambiguity_hold`` steps pass, so a crossing does not hand one's detections to the other."""
-        col_of = {i: j for i, j in matches}
-        held: dict[int, float] = {}
-        for i, k in contested:
-            held[i] = cost[i, col_of[i]]
-            held[k] = cost[k, col_of[k]] if k in col_of else cost[k, col_of[i]]
-        return {i: c for i, c in held.items() if self.tracks[i].ambiguous_steps < self.cfg.ambiguity_hold}
+                    held[i] = cost[i, j]
+                    held[k] = cost[k, l] if l is not None else cost[k, j]
+        return {i: c for i, c in held.items() if self.tracks[i].ambiguous_steps < cfg.ambiguity_hold}
 
     def _cascade(self, confirmed: list[int], evidence: np.ndarray, free: np.ndarray,
                  meas: Measurements) -> list[tuple[int, int]]:
