@@ -142,6 +142,16 @@ def random_problems(rng: np.random.Generator, mpc: MPCSafetyFilter, n: int) -> l
     return out
 
 
+def timed_pass(solve, problems: list[Linearization], times: list[float]) -> list:
+    """``solve`` each instance in order, appending each wall time (s) to ``times``; the answers."""
+    answers = []
+    for lin in problems:
+        tick = time.perf_counter()
+        answers.append(solve(lin))
+        times.append(time.perf_counter() - tick)
+    return answers
+
+
 def time_solvers(mpc: MPCSafetyFilter, reference: IpoptReference, problems: list[Linearization],
                  rounds: int = 2) -> dict:
     """Wall time (s) per instance of OSQP (parameter update + warm-started solve, the instances in order)
@@ -153,18 +163,10 @@ def time_solvers(mpc: MPCSafetyFilter, reference: IpoptReference, problems: list
     for refilling the caches (about twice its own time on these problems)."""
     osqp_t, ipopt_t, ours, theirs = [], [], [], []
     for round_ in range(rounds):
-        for lin in problems:
-            tick = time.perf_counter()
-            solution = mpc.solve_qp(lin)
-            osqp_t.append(time.perf_counter() - tick)
-            if round_ == 0:
-                ours.append(solution)
-        for lin in problems:
-            tick = time.perf_counter()
-            answer = reference.solve(lin)
-            ipopt_t.append(time.perf_counter() - tick)
-            if round_ == 0:
-                theirs.append(answer)
+        answers = timed_pass(mpc.solve_qp, problems, osqp_t)
+        ours = answers if round_ == 0 else ours
+        answers = timed_pass(reference.solve, problems, ipopt_t)
+        theirs = answers if round_ == 0 else theirs
     osqp_i, ipopt_i = [], []
     for lin in problems:
         tick = time.perf_counter()
