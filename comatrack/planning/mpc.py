@@ -60,6 +60,7 @@ from comatrack.planning import _checks
 from comatrack.planning.kinematics import (
     brake_velocities, casadi_step, rollout, shift_velocities, unwrap_headings, waypoints_to_velocities,
 )
+from comatrack.planning.sight import point_segment_distance
 from comatrack.registry import make_config, register
 
 
@@ -822,12 +823,7 @@ class MPCSafetyFilter:
         poses = rollout(u, cfg.dt)
         if len(steps):
             path = np.vstack([np.zeros(2), poses[:, :2]])
-            start, seg = path[:-1], path[1:] - path[:-1]  # chords (H, 2)
-            rel = centres[:, None, :] - start[None]  # (K, H, 2)
-            along = np.clip(np.einsum("khi,hi->kh", rel, seg) / np.maximum(np.einsum("hi,hi->h", seg, seg), 1e-12),
-                            0.0, 1.0)
-            gap = rel - along[..., None] * seg[None]
-            dist = np.sqrt(np.einsum("khi,khi->kh", gap, gap))
+            dist = point_segment_distance(centres, path[:-1], path[1:]).T  # (K, H): each disc to each chord
             dist[np.arange(1, cfg.horizon + 1)[None, :] > steps[:, None]] = np.inf  # only chords up to the row's step
             if np.any(dist.min(axis=1) < radii + cfg.backoff):
                 return None

@@ -2,7 +2,8 @@
 
 The scan's returns, taken in ray order, are joined into wall segments wherever two neighbouring returns
 lie at most ``max_gap`` apart, so a wall blocks a sight line even between two rays. Used by the
-``pursuit`` proposer to find a place from which a target hidden behind a corner is in view again.
+``pursuit`` proposer to find a place from which a target hidden behind a corner is in view again;
+:func:`point_segment_distance` also serves the ``mpc`` filter.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ def wall_segments(ranges: np.ndarray, angles: np.ndarray, max_range: float, max_
     a = np.asarray(angles, dtype=float).reshape(-1)
     if r.shape != a.shape:
         raise ValueError(f"lidar ranges {r.shape} and angles {a.shape} differ in length")
+    if len(r) < 2:
+        return np.zeros((0, 2, 2))
     hit = np.isfinite(r) & np.isfinite(a) & (r >= 0) & (r < max_range)
     points = np.column_stack([np.where(hit, r, 0.0) * np.cos(a), np.where(hit, r, 0.0) * np.sin(a)])
     if ignore is not None and ignore_radius > 0:
@@ -28,8 +31,6 @@ def wall_segments(ranges: np.ndarray, angles: np.ndarray, max_range: float, max_
     points, hit = points[order], hit[order]
     nxt = np.roll(np.arange(len(points)), -1)
     joined = hit & hit[nxt] & (np.hypot(*(points - points[nxt]).T) <= max_gap)
-    if len(points) < 2:
-        return np.zeros((0, 2, 2))
     return np.stack([points[joined], points[nxt][joined]], axis=1)
 
 
