@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from comatrack.contract import MAX_SPEED, CertifiedPlan, ProposerInput, RobotState, TargetBelief, WaypointProposer
+from comatrack.planning.condition import ConditionConfig, condition_dim
 from comatrack.planning.controller import VelocityController, VelocityControllerConfig
+from comatrack.planning.flow_model import FlowModelConfig, FlowWaypointModel
+from comatrack.planning.flow_proposer import FlowProposer, FlowProposerConfig
 from comatrack.planning.ibvs import IBVSConfig, IBVSProposer
 from comatrack.planning.pursuit import PursuitConfig, PursuitProposer
 from comatrack.planning.sight import segments_blocked, wall_segments
@@ -114,6 +118,27 @@ def test_pursuit_with_a_clear_view_ignores_the_walls() -> None:
     assert np.allclose(PursuitProposer().propose(inputs), PursuitProposer(seek_sight=False).propose(inputs))
     empty = ProposerInput((belief(3.0, 0.0),), None, np.zeros(0), np.zeros(0), 8.0)
     assert np.allclose(PursuitProposer().propose(empty), PursuitProposer(seek_sight=False).propose(empty))
+
+
+def test_flow_defers_to_the_pursuit_viewpoint_only_while_walls_hide_the_target() -> None:
+    condition = ConditionConfig(window=2, lidar_bins=8)
+    torch.manual_seed(0)
+    model = FlowWaypointModel(FlowModelConfig(cond_dim=condition_dim(condition), hidden=16, depth=1,
+                                              time_features=4, cond_features=4))
+    wall = scan([((1.0, -3.0), (1.0, 0.3))])
+    hidden = ProposerInput((belief(2.5, 0.0),), None, wall, ANGLES, 8.0)
+    seen = ProposerInput((belief(3.0, 2.0),), None, wall, ANGLES, 8.0)
+    sighted = FlowProposer(FlowProposerConfig(n_steps=3, condition=condition), model=model)
+    blind = FlowProposer(FlowProposerConfig(n_steps=3, condition=condition, seek_sight=False), model=model)
+    plans = sighted.propose_batch([hidden, seen])
+    assert sighted.last_deferred.tolist() == [True, False]
+    assert np.allclose(plans[0], PursuitProposer().propose(hidden))  # the viewpoint plan past the wall
+    assert np.allclose(plans[1], blind.propose(seen)) and not np.allclose(plans[0], blind.propose(hidden))
+    assert not blind.last_deferred.any()
+    # GRPO's sampler always samples the flow, hidden target or not
+    assert sighted.propose_stochastic([hidden], noise_std=0.1).waypoints.shape == (1, 5, 3)
+    with pytest.raises(ValueError, match="PursuitConfig"):
+        FlowProposerConfig(sight={"follow_distance": 2.0})
 
 
 def test_ibvs_servo_signs() -> None:

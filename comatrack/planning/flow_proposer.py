@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -14,6 +14,7 @@ from comatrack.planning import _checks
 from comatrack.planning.condition import ConditionConfig, condition_dim, encode_condition
 from comatrack.planning.flow_model import FlowWaypointModel, load_checkpoint
 from comatrack.planning.kinematics import hold_waypoints
+from comatrack.planning.pursuit import PursuitConfig, PursuitProposer
 from comatrack.registry import make_config, register
 
 DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parent / "data" / "flow_default.pt")
@@ -38,6 +39,13 @@ class FlowProposerConfig:
     :meth:`FlowProposer.propose_stochastic` always starts from full noise."""
     condition: ConditionConfig = field(default_factory=ConditionConfig)
     """Condition layout, used when the checkpoint does not carry one."""
+    seek_sight: bool = True
+    """While lidar walls hide the predicted target, :meth:`FlowProposer.propose` returns the ``pursuit``
+    plan to a viewpoint (:meth:`~comatrack.planning.pursuit.PursuitProposer.sight_plan`) instead of a flow
+    sample; with a clear view the plan is the flow's. :meth:`FlowProposer.propose_stochastic` never
+    defers (GRPO trains the flow alone)."""
+    sight: PursuitConfig = field(default_factory=PursuitConfig)
+    """The pursuit parameters used with ``seek_sight``."""
 
     def __post_init__(self) -> None:
         _checks.positive_int("n_steps", self.n_steps)
@@ -45,6 +53,8 @@ class FlowProposerConfig:
             raise ValueError(f"seed must be an int, got {self.seed!r}")
         if not 0.0 <= self.temperature <= 2.0:
             raise ValueError(f"temperature must be in [0, 2], got {self.temperature!r}")
+        if not isinstance(self.sight, PursuitConfig):
+            raise ValueError(f"sight must be a PursuitConfig, got {type(self.sight).__name__}")
 
 
 @dataclass(frozen=True)
@@ -64,7 +74,8 @@ class FlowProposer:
     """``propose(inputs) -> (H, 3)`` by Euler-sampling the flow model conditioned on
     :func:`~comatrack.planning.condition.encode_condition`. Inputs that cannot be encoded (NaN belief,
     empty lidar, no target belief) give the stand-still plan and set ``last_error``; the same seed gives
-    the same samples."""
+    the same samples. With ``seek_sight`` (default) an input whose target walls hide gets pursuit's
+    viewpoint plan; ``last_deferred`` (B,) says which inputs of the last batch did."""
 
     def __init__(self, config: FlowProposerConfig | None = None, model: FlowWaypointModel | None = None,
                  **overrides: Any) -> None:
@@ -81,6 +92,9 @@ class FlowProposer:
         self.model = model.eval()
         self.condition = condition
         self.last_error: str | None = None
+        self.last_deferred = np.zeros(0, dtype=bool)
+        self._sight = PursuitProposer(replace(self.config.sight, horizon=model.config.horizon)) \
+            if self.config.seek_sight else None
         self._generator = torch.Generator().manual_seed(self.config.seed)
 
     def reset(self, seed: int | None = None) -> None:
@@ -106,12 +120,19 @@ class FlowProposer:
         return self.propose_batch([inputs])[0]
 
     def propose_batch(self, inputs: Sequence[ProposerInput]) -> np.ndarray:
-        """Waypoints (B, H, 3); unusable inputs get the stand-still plan (and set ``last_error``)."""
+        """Waypoints (B, H, 3); unusable inputs get the stand-still plan (and set ``last_error``), inputs
+        whose target walls hide get pursuit's viewpoint plan (with ``seek_sight``)."""
         H = self.model.config.horizon
         out = np.repeat(hold_waypoints(H)[None], len(inputs), axis=0)
         encoded = [self._encode_one(i) for i in inputs]
-        good = [k for k, (vec, _) in enumerate(encoded) if vec is not None]
         self.last_error = next((why for _, why in encoded if why is not None), None)
+        self.last_deferred = np.zeros(len(inputs), dtype=bool)
+        if self._sight is not None:
+            for k, (vec, _) in enumerate(encoded):
+                plan = None if vec is None else self._sight.sight_plan(inputs[k])
+                if plan is not None:
+                    out[k], self.last_deferred[k] = plan, True
+        good = [k for k, (vec, _) in enumerate(encoded) if vec is not None and not self.last_deferred[k]]
         if good:
             conditions = torch.as_tensor(np.stack([encoded[k][0] for k in good]))
             samples = self.model.sample(conditions, self.config.n_steps, self._generator,

@@ -85,13 +85,28 @@ class PursuitProposer:
 
     def propose(self, inputs: ProposerInput) -> np.ndarray:
         """Waypoints (H, 3) in the robot frame."""
-        cfg = self.config
         belief = latest_usable(inputs.window)
         if belief is None:
-            return hold_waypoints(cfg.horizon)
-        target = np.asarray(belief.position, float).reshape(2)
-        velocity = np.asarray(belief.velocity, float).reshape(2) if cfg.use_velocity else np.zeros(2)
-        viewpoint = self._viewpoint(target + velocity * cfg.horizon * cfg.dt, inputs) if cfg.seek_sight else None
+            return hold_waypoints(self.config.horizon)
+        target, velocity = self._target_motion(belief)
+        viewpoint = self._viewpoint(target + velocity * self.config.horizon * self.config.dt, inputs) \
+            if self.config.seek_sight else None
+        return self._plan(target, velocity, viewpoint)
+
+    def sight_plan(self, inputs: ProposerInput) -> np.ndarray | None:
+        """The plan (H, 3) toward a viewpoint while lidar walls hide the predicted target, or ``None`` when
+        the robot sees it (or has no usable belief, or no viewpoint qualifies), whatever ``seek_sight``
+        says. Lets other proposers defer to pursuit while the target is hidden."""
+        belief = latest_usable(inputs.window)
+        if belief is None:
+            return None
+        target, velocity = self._target_motion(belief)
+        viewpoint = self._viewpoint(target + velocity * self.config.horizon * self.config.dt, inputs)
+        return None if viewpoint is None else self._plan(target, velocity, viewpoint)
+
+    def _plan(self, target: np.ndarray, velocity: np.ndarray, viewpoint: np.ndarray | None) -> np.ndarray:
+        """Waypoints (H, 3) toward ``follow_distance`` short of the predicted target, or toward ``viewpoint``."""
+        cfg = self.config
         out = np.zeros((cfg.horizon, 3))
         pos, heading = np.zeros(2), 0.0
         for k in range(cfg.horizon):
@@ -109,6 +124,12 @@ class PursuitProposer:
                 heading += turn
             out[k] = (pos[0], pos[1], wrap_angle(heading))
         return out
+
+    def _target_motion(self, belief: TargetBelief) -> tuple[np.ndarray, np.ndarray]:
+        """Position (2,) and the velocity (2,) pursuit predicts with (zero without ``use_velocity``)."""
+        target = np.asarray(belief.position, float).reshape(2)
+        velocity = np.asarray(belief.velocity, float).reshape(2) if self.config.use_velocity else np.zeros(2)
+        return target, velocity
 
     def _viewpoint(self, target: np.ndarray, inputs: ProposerInput) -> np.ndarray | None:
         """The nearest reachable point (2,) with a clear view of ``target`` when the robot has none; ``None``
