@@ -3,10 +3,14 @@
 Problem (one sequential-QP iterate, built once, parameters updated per call)::
 
     min  sum_k (u_k - u^p_k)' W_u (u_k - u^p_k) + w_p |p_k - p^p_k|^2 + w_th (th_k - th^p_k)^2
-         + sum_j rho_1 s_j + rho_2 s_j^2
+         + sum_k rho_1 s_k + rho_2 s_k^2
     s.t. x_{k+1} = f(xb_k, ub_k) + A_k (x_k - xb_k) + B_k (u_k - ub_k),  x_0 = 0        (dynamics)
          |u_k| <= MAX_SPEED,  |u_k - u_{k-1}| <= MAX_ACCEL * dt,  u_{-1} = current velocity
-         g_j(a_j) + n_j' (p_k - a_j) + s_j >= R_j,  0 <= s_j <= max_slack               (keep-out)
+         g_j(a_j) + n_j' (p_k - a_j) + s_k >= R_j,  0 <= s_k <= max_slack  (keep-out row j of step k)
+
+The keep-out rows of one step share that step's slack ``s_k``: the certificate only uses the largest
+slack, and ``H`` slack variables instead of one per row keep the KKT system small (55 -> 35 variables,
+95 -> 75 constraints with the defaults), which saves about a tenth of OSQP's time per QP.
 
 ``u^p``/``p^p``/``th^p`` are the proposal converted by the exact inverse kinematics; ``(xb, ub)`` the
 linearisation point: the proposal projected onto the speed/acceleration limits (then the previous QP
@@ -184,7 +188,7 @@ class Linearization:
 
 @dataclass(frozen=True)
 class QPSolution:
-    """OSQP's answer: ``u`` (H, 3), ``x`` (H, 3) linearised poses, ``slack`` (R,), OSQP status string,
+    """OSQP's answer: ``u`` (H, 3), ``x`` (H, 3) linearised poses, ``slack`` (H,) per step, OSQP status string,
     solve time (s, OSQP's own ``solve_time`` plus polish), ADMM iterations and rho updates."""
 
     u: np.ndarray
@@ -404,10 +408,10 @@ class MPCSafetyFilter:
         cfg = self.config
         H, R = cfg.horizon, self.n_rows
         nx = nu = 3 * H
-        self.n_var = nx + nu + R
+        self.n_var = nx + nu + H
         self._ix = lambda k, i: 3 * (k - 1) + i  # state x_k (k = 1..H), component i
         self._iu = lambda k, i: nx + 3 * k + i  # input u_k (k = 0..H-1)
-        self._is = lambda j: nx + nu + j
+        self._is = lambda k: nx + nu + k - 1  # slack s_k of step k = 1..H
         rows: list[int] = []
         cols: list[int] = []
         row = 0
@@ -430,7 +434,7 @@ class MPCSafetyFilter:
         for j in range(R):
             k = int(self._row_step[j])
             rows += [row + j, row + j, row + j]
-            cols += [self._ix(k, 0), self._ix(k, 1), self._is(j)]
+            cols += [self._ix(k, 0), self._ix(k, 1), self._is(k)]
         row += R
         # speed bounds on u, acceleration bounds on u_k - u_{k-1}
         self._box_row0 = row
@@ -446,9 +450,9 @@ class MPCSafetyFilter:
                     rows.append(row + 3 * k + i), cols.append(self._iu(k - 1, i))
         row += 3 * H
         self._slack_row0 = row
-        for j in range(R):
-            rows.append(row + j), cols.append(self._is(j))
-        row += R
+        for k in range(1, H + 1):
+            rows.append(row + k - 1), cols.append(self._is(k))
+        row += H
         self.n_con = row
         entries = np.array(rows) * self.n_var + np.array(cols)
         if len(np.unique(entries)) != len(entries):
@@ -463,7 +467,7 @@ class MPCSafetyFilter:
         # cost: 0.5 z'Pz + q'z with P diagonal
         wu = np.tile(np.asarray(cfg.weight_velocity, float), H)
         wx = np.tile([cfg.weight_position, cfg.weight_position, cfg.weight_heading], H)
-        self._p_diag = 2.0 * np.concatenate([wx, wu, np.full(R, cfg.slack_quadratic)])
+        self._p_diag = 2.0 * np.concatenate([wx, wu, np.full(H, cfg.slack_quadratic)])
         P = sp.diags(self._p_diag, format="csc")
         self._qp_data = self._qp_data_function()
         n_one = 3 * H  # build order of the entries: dynamics identity, -A_k (k >= 1), -B_k, keep-out rows, ...
@@ -547,7 +551,7 @@ class MPCSafetyFilter:
             ko_rhs.append(ca.if_else(active[j], radii[j] - g + n0 * pb[0] + n1 * pb[1], 0))
         ones = [ca.SX(1.0)] * (3 * H)
         acc = [ca.SX(v) for v in self._acc_values(H)]
-        values = ones + a_blocks + b_blocks + ko_values + ones + acc + [ca.SX(1.0)] * R
+        values = ones + a_blocks + b_blocks + ko_values + ones + acc + [ca.SX(1.0)] * H
         csc = [None] * len(values)
         for entry, position in enumerate(self._entry_pos):
             csc[position] = values[entry]
@@ -624,11 +628,11 @@ class MPCSafetyFilter:
         H, R = cfg.horizon, self.n_rows
         vmax = np.tile(np.asarray(cfg.max_speed, float), H)
         dv = np.tile(np.asarray(cfg.max_accel, float) * cfg.dt, H)
-        self._lo = np.concatenate([np.zeros(3 * H), np.full(R, -np.inf), -vmax, -dv, np.zeros(R)])
-        self._hi = np.concatenate([np.zeros(3 * H), np.full(R, np.inf), vmax, dv, np.full(R, cfg.max_slack)])
+        self._lo = np.concatenate([np.zeros(3 * H), np.full(R, -np.inf), -vmax, -dv, np.zeros(H)])
+        self._hi = np.concatenate([np.zeros(3 * H), np.full(R, np.inf), vmax, dv, np.full(H, cfg.max_slack)])
         wu = np.asarray(cfg.weight_velocity, float)
         wx = np.array([cfg.weight_position, cfg.weight_position, cfg.weight_heading])
-        self._q = np.concatenate([np.tile(-2.0 * wx, H), np.tile(-2.0 * wu, H), np.full(R, cfg.slack_linear)])
+        self._q = np.concatenate([np.tile(-2.0 * wx, H), np.tile(-2.0 * wu, H), np.full(H, cfg.slack_linear)])
 
     @staticmethod
     def _acc_values(H: int) -> list[float]:
@@ -702,7 +706,7 @@ class MPCSafetyFilter:
         H = cfg.horizon
         q, A_data, lo, hi = self._parameters(lin)
         self._solver.update(q=q, l=lo, u=hi, Ax=A_data)
-        guess = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), np.zeros(self.n_rows)])
+        guess = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), np.zeros(H)])
         self._solver.warm_start(x=guess)
         result = self._solver.solve(raise_error=False)
         info = result.info

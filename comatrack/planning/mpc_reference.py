@@ -23,7 +23,7 @@ class IpoptReference:
         R = H * (1 + M)
         self.n_rows = R
         row_step = np.repeat(np.arange(1, H + 1), 1 + M)
-        X, U, S = ca.SX.sym("X", 3, H), ca.SX.sym("U", 3, H), ca.SX.sym("S", R)
+        X, U, S = ca.SX.sym("X", 3, H), ca.SX.sym("U", 3, H), ca.SX.sym("S", H)  # one slack per step
         Xb, Ub = ca.SX.sym("Xb", 3, H), ca.SX.sym("Ub", 3, H)
         C, radius, active = ca.SX.sym("C", 2, R), ca.SX.sym("radius", R), ca.SX.sym("active", R)
         anchor = ca.SX.sym("anchor", 2, R)
@@ -55,7 +55,7 @@ class IpoptReference:
             pb = anchor[:, j]
             gap = pb - C[:, j]
             dist = ca.norm_2(gap)
-            linear = dist + ca.dot(gap / dist, X[:2, k] - pb) + S[j] - radius[j]
+            linear = dist + ca.dot(gap / dist, X[:2, k] - pb) + S[k] - radius[j]
             constraints.append(ca.if_else(active[j] > 0.5, linear, 0))
             lbg.append(0.0)
             ubg.append(np.inf)
@@ -67,18 +67,18 @@ class IpoptReference:
                    "ipopt.max_iter": 200}
         self._solver = ca.nlpsol("mpc_reference", "ipopt", nlp, options)
         vmax = np.tile(np.asarray(cfg.max_speed, float), H)
-        self._lbx = np.concatenate([np.full(3 * H, -np.inf), -vmax, np.zeros(R)])
-        self._ubx = np.concatenate([np.full(3 * H, np.inf), vmax, np.full(R, cfg.max_slack)])
+        self._lbx = np.concatenate([np.full(3 * H, -np.inf), -vmax, np.zeros(H)])
+        self._ubx = np.concatenate([np.full(3 * H, np.inf), vmax, np.full(H, cfg.max_slack)])
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
 
     def solve(self, lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-        """``(u (H, 3), x (H, 3), slack (R,), success)`` for the QP instance ``lin``."""
+        """``(u (H, 3), x (H, 3), slack (H,), success)`` for the QP instance ``lin``."""
         H = self.config.horizon
         # casadi vec() is column-major: a (3, H) symbol takes the (H, 3) arrays row by row
         p = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), lin.centres.reshape(-1), lin.radii,
                             lin.active.astype(float), lin.v0, lin.u_prop.reshape(-1), lin.x_prop.reshape(-1),
                             lin.anchors.reshape(-1)])
-        x0 = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), np.zeros(self.n_rows)])
+        x0 = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), np.zeros(H)])
         out = self._solver(x0=x0, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
         z = np.asarray(out["x"]).reshape(-1)
         success = bool(self._solver.stats()["success"])
