@@ -122,6 +122,22 @@ def test_osqp_matches_ipopt_on_random_instances(mpc: MPCSafetyFilter, reference:
     assert solved >= 10 and moved >= 8  # keep-out constraints were active, not a copy of the proposal
 
 
+def test_compiled_osqp_path_gives_the_wrapper_answers() -> None:
+    """The filter drives OSQP's compiled solver directly; the public wrapper gives the same QP answers."""
+    compiled, wrapped = MPCSafetyFilter(), MPCSafetyFilter()
+    assert compiled._osqp.core is not None  # the installed osqp exposes it: the fast path is the one tested
+    wrapped._osqp.core = None
+    rng = np.random.default_rng(4)
+    statuses = set()
+    for _ in range(30):
+        lin = compiled.linearize(*conflict_instance(rng, 20))
+        ours, theirs = compiled.solve_qp(lin), wrapped.solve_qp(lin)
+        statuses.add(ours.status)
+        assert ours.status == theirs.status and ours.iterations == theirs.iterations
+        assert np.array_equal(ours.u, theirs.u, equal_nan=True) and np.array_equal(ours.slack, theirs.slack, equal_nan=True)
+    assert "solved" in statuses and len(statuses) >= 2  # feasible and infeasible instances both compared
+
+
 def test_certified_plan_keeps_radius_whenever_feasible(mpc: MPCSafetyFilter, reference: IpoptReference) -> None:
     rng = np.random.default_rng(3)
     feasible = feasible_certified = certified = 0

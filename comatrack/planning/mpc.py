@@ -67,6 +67,9 @@ from comatrack.planning.kinematics import (
 from comatrack.planning.sight import point_segment_distance
 from comatrack.registry import make_config, register
 
+OSQP_INFTY = 1e30
+"""OSQP's infinity: bounds at or beyond it are no bounds."""
+
 
 @dataclass(frozen=True)
 class MPCConfig:
@@ -198,6 +201,40 @@ class QPSolution:
     solve_time: float
     iterations: int = 0
     rho_updates: int = 0
+
+
+class _OSQPCore:
+    """The per-call OSQP operations (update, warm start, solve) on OSQP's compiled solver object when the
+    installed ``osqp`` exposes it (``OSQP._solver``, osqp >= 1.0), else through the public wrapper.
+
+    The wrapper's ``solve`` copies every info field into a namespace and its ``update`` re-clips the bounds
+    and keeps a derivative cache: together about a tenth of a policy QP's time here. Bounds passed to
+    :meth:`update` are passed on as they are: the filter keeps them within ``[-OSQP_INFTY, OSQP_INFTY]``."""
+
+    _METHODS = ("update_data_vec", "update_data_mat", "warm_start", "solve", "info", "solution")
+
+    def __init__(self, solver: osqp.OSQP) -> None:
+        self.solver = solver
+        core = getattr(solver, "_solver", None)
+        self.core = core if core is not None and all(hasattr(core, name) for name in self._METHODS) else None
+
+    def update(self, q: np.ndarray, lo: np.ndarray, hi: np.ndarray, A_data: np.ndarray) -> None:
+        if self.core is None:
+            self.solver.update(q=q, l=lo, u=hi, Ax=A_data)
+        else:
+            self.core.update_data_vec(q=q, l=lo, u=hi)
+            self.core.update_data_mat(P_x=None, P_i=None, A_x=A_data, A_i=None)
+
+    def warm_start(self, x: np.ndarray) -> None:
+        (self.core or self.solver).warm_start(x, None)
+
+    def solve(self) -> tuple[np.ndarray, Any]:
+        """``(x, info)``; read ``info`` before the next solve (the compiled object's is live)."""
+        if self.core is None:
+            result = self.solver.solve(raise_error=False)
+            return result.x, result.info
+        self.core.solve()
+        return self.core.solution.x, self.core.info
 
 
 class _CallData:
@@ -506,6 +543,7 @@ class MPCSafetyFilter:
             polishing=cfg.polish, polish_refine_iter=cfg.polish_refine_iter, warm_starting=True,
             check_termination=cfg.check_termination,
         )
+        self._osqp = _OSQPCore(self._solver)
 
     def _nominal(self) -> Linearization:
         H, R = self.config.horizon, self.n_rows
@@ -568,7 +606,7 @@ class MPCSafetyFilter:
         A_data, d, ko_rhs = self._qp_data_numpy(lin)
         lo, hi = self._lo.copy(), self._hi.copy()
         lo[:3 * H] = hi[:3 * H] = d
-        lo[self._ko_row0:self._box_row0] = np.where(lin.active, ko_rhs, -np.inf)
+        lo[self._ko_row0:self._box_row0] = np.where(lin.active, ko_rhs, -OSQP_INFTY)
         lo[self._acc_row0:self._acc_row0 + 3] += lin.v0
         hi[self._acc_row0:self._acc_row0 + 3] += lin.v0
         q = self._q.copy()
@@ -628,8 +666,8 @@ class MPCSafetyFilter:
         H, R = cfg.horizon, self.n_rows
         vmax = np.tile(np.asarray(cfg.max_speed, float), H)
         dv = np.tile(np.asarray(cfg.max_accel, float) * cfg.dt, H)
-        self._lo = np.concatenate([np.zeros(3 * H), np.full(R, -np.inf), -vmax, -dv, np.zeros(H)])
-        self._hi = np.concatenate([np.zeros(3 * H), np.full(R, np.inf), vmax, dv, np.full(H, cfg.max_slack)])
+        self._lo = np.concatenate([np.zeros(3 * H), np.full(R, -OSQP_INFTY), -vmax, -dv, np.zeros(H)])
+        self._hi = np.concatenate([np.zeros(3 * H), np.full(R, OSQP_INFTY), vmax, dv, np.full(H, cfg.max_slack)])
         wu = np.asarray(cfg.weight_velocity, float)
         wx = np.array([cfg.weight_position, cfg.weight_position, cfg.weight_heading])
         self._q = np.concatenate([np.tile(-2.0 * wx, H), np.tile(-2.0 * wu, H), np.full(H, cfg.slack_linear)])
@@ -705,21 +743,19 @@ class MPCSafetyFilter:
         cfg = self.config
         H = cfg.horizon
         q, A_data, lo, hi = self._parameters(lin)
-        self._solver.update(q=q, l=lo, u=hi, Ax=A_data)
+        self._osqp.update(q, lo, hi, A_data)
         guess = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), np.zeros(H)])
-        self._solver.warm_start(x=guess)
-        result = self._solver.solve(raise_error=False)
-        info = result.info
+        self._osqp.warm_start(guess)
+        x, info = self._osqp.solve()
         solve_time, iterations, rho_updates = info.solve_time + info.polish_time, info.iter, info.rho_updates
         if self._two_stage and info.status in ("solved", "solved inaccurate") and info.status_polish != 1 \
                 and max(info.prim_res, info.dual_res) > cfg.eps_abs:
             self._solver.update_settings(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel)
-            result = self._solver.solve(raise_error=False)
+            x, info = self._osqp.solve()
             self._solver.update_settings(eps_abs=cfg.eps_first, eps_rel=cfg.eps_first)
-            info = result.info
             solve_time, iterations = solve_time + info.solve_time + info.polish_time, iterations + info.iter
             rho_updates += info.rho_updates
-        z = np.asarray(result.x, dtype=float)
+        z = np.asarray(x, dtype=float)
         if z.shape != (self.n_var,) or not np.all(np.isfinite(z)):
             z = np.full(self.n_var, np.nan)
         return QPSolution(u=z[3 * H:6 * H].reshape(H, 3), x=z[:3 * H].reshape(H, 3), slack=z[6 * H:],
