@@ -240,6 +240,33 @@ def test_opponent_tracked_apart_from_people() -> None:
     assert outputs[-1].target.track_id != outputs[-1].opponent.track_id
 
 
+def test_unseen_opponent_stops_and_is_dropped_while_the_target_coasts_on() -> None:
+    """A robot that drives at 1 m/s and then stays undetected: its belief slows (``opponent_velocity_decay``)
+    and disappears after ``opponent_max_age`` steps, while the hidden target keeps its lock for longer."""
+    rng = np.random.default_rng(5)
+    steps = 40
+    person = Walker(0, line((3.0, 0.0), (0.3, 0.0), steps), appearance(rng))
+    person.visible = np.ones(steps, dtype=bool)
+    person.visible[15:] = False
+    robot = Walker(50, line((1.0, 0.5), (1.0, 0.0), steps), appearance(rng), label="robot")
+    robot.visible = np.ones(steps, dtype=bool)
+    robot.visible[15:] = False
+    episode = render([person, robot], static_robot(steps), rng, target_id=0)
+    config = KalmanMemoryConfig(opponent_max_age=10, opponent_velocity_decay=0.8)
+    outputs = run_memory(KalmanMemory(config), episode)
+    last_seen = outputs[14].opponent.position
+    coasted = outputs[14 + 10].opponent
+    assert coasted is not None and coasted.steps_since_seen == 10
+    walker_like = run_memory(KalmanMemory(KalmanMemoryConfig(opponent_max_age=10, opponent_velocity_decay=0.99)),
+                             episode)[14 + 10].opponent
+    # decaying by 0.8 a step the coast covers about 0.4 s of the last velocity, not 10 steps' 1 m
+    assert np.linalg.norm(coasted.position - last_seen) < 0.6 < np.linalg.norm(walker_like.position - last_seen)
+    assert all(o.opponent is None for o in outputs[14 + 11:])
+    assert outputs[-1].target is not None and outputs[-1].target.steps_since_seen == steps - 15
+    with pytest.raises(ValueError, match="opponent_velocity_decay"):
+        KalmanMemoryConfig(opponent_velocity_decay=0.0)
+
+
 def test_window_length_and_order() -> None:
     rng = np.random.default_rng(2)
     steps = 12

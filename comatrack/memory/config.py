@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 from comatrack.contract import CONTROL_DT
 
@@ -105,6 +105,14 @@ class KalmanMemoryConfig:
     """Coasting steps after which a track is deleted."""
     target_max_age: int = 80
     """Coasting steps after which the locked target's track is deleted and the lock released."""
+    opponent_max_age: int = 10
+    """Coasting steps after which a robot track (the opponent's included) is deleted. Held as long as the
+    target's (80 steps) at the walkers' velocity decay, the coasting opponent belief drifted metres from
+    the robot (duel-competitive val, oracle perception: median error 2-6 m on coasting steps with the
+    opponent within 1.5 m), and the stale track kept a fresh detection from starting a new one. Without a
+    belief the safety filter still keeps clear of the robot's lidar returns."""
+    opponent_velocity_decay: float = 0.8
+    """``coast_velocity_decay`` of robot tracks: an agent that turns and brakes, not a walker."""
     merge_distance: float = 0.35
     """Detections of one label in different views closer than this (m) are fused (overlapping cameras)."""
     lock_settle: int = 5
@@ -138,9 +146,9 @@ class KalmanMemoryConfig:
         _non_negative(self, "min_measurement_std", "merge_distance", "grounding_tie_tol", "reid_appearance_gate",
                       "rescue_distance", "rescue_bearing", "rescue_range", "birth_density")
         _unit(self, "appearance_weight", "ambiguity_penalty", "reacquire_threshold")
-        _unit(self, "coast_velocity_decay", "grounding_rate", "confidence_rate", "coast_confidence_decay",
+        _unit(self, "coast_velocity_decay", "opponent_velocity_decay", "grounding_rate", "confidence_rate", "coast_confidence_decay",
               open_low=True)
-        _integers(self, "gallery_size", "n_init", "max_age", "target_max_age", "window")
+        _integers(self, "gallery_size", "n_init", "max_age", "target_max_age", "opponent_max_age", "window")
         _integers(self, "ambiguity_hold", "lock_settle", minimum=0)
         _integers(self, "ambiguity_max_unseen", "rescue_max_unseen")
         for name in ("generic_appearance", "cascade", "reacquire_newcomers_only"):
@@ -148,6 +156,12 @@ class KalmanMemoryConfig:
                 raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}, got {self.selection!r}")
+
+    def for_robots(self) -> "KalmanMemoryConfig":
+        """The config robot tracks run with: ``opponent_max_age`` for every robot track (the opponent's
+        too: it is not held like the locked target) and ``opponent_velocity_decay`` while coasting."""
+        return replace(self, max_age=self.opponent_max_age, target_max_age=self.opponent_max_age,
+                       coast_velocity_decay=self.opponent_velocity_decay)
 
 
 @dataclass(frozen=True)

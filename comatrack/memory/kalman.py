@@ -87,7 +87,7 @@ class KalmanMemory:
     def __init__(self, config: KalmanMemoryConfig | None = None, **overrides: Any) -> None:
         self.config = make_config(KalmanMemoryConfig, config, overrides)
         self.people = MultiObjectTracker(self.config, "person")
-        self.robots = MultiObjectTracker(self.config, "robot")
+        self.robots = MultiObjectTracker(self.config.for_robots(), "robot")
         self.selector = TargetSelector(self.config)
         self.reset()
 
