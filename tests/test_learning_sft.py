@@ -14,7 +14,7 @@ from comatrack.learning.sft import SFTArgs, load_state, log_path, state_path, tr
 from comatrack.planning.condition import ConditionConfig, condition_dim
 from comatrack.planning.flow_model import FlowModelConfig, FlowWaypointModel, load_checkpoint, save_checkpoint
 from comatrack.planning.flow_proposer import FlowProposer, FlowProposerConfig
-from comatrack.policy import TrackingPolicy
+from comatrack.policy import TrackingPolicy, preset
 
 D = condition_dim(ConditionConfig())
 
@@ -120,7 +120,9 @@ def test_corrupt_or_mismatched_checkpoints_give_clear_errors(dataset, tmp_path):
 def test_learned_preset_runs_with_the_shipped_checkpoint(stt_episode):
     from comatrack.sim.env import TrackEnv
 
-    policy = TrackingPolicy("learned")
+    assert TrackingPolicy("learned").proposer.config.seek_sight
+    # the imitation check is on the flow's own plans (seek_sight hands hidden-target steps to pursuit)
+    policy = TrackingPolicy(preset("learned").with_overrides(["proposer.seek_sight=false"]))
     assert Path(policy.proposer.config.checkpoint).name == "flow_default.pt"
     assert Path(policy.proposer.config.checkpoint).stat().st_size < 3_000_000
     env = TrackEnv(suite="stt", split="val", episodes=[stt_episode], max_steps=12)
