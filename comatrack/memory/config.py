@@ -146,8 +146,8 @@ class KalmanMemoryConfig:
         _non_negative(self, "min_measurement_std", "merge_distance", "grounding_tie_tol", "reid_appearance_gate",
                       "rescue_distance", "rescue_bearing", "rescue_range", "birth_density")
         _unit(self, "appearance_weight", "ambiguity_penalty", "reacquire_threshold")
-        _unit(self, "coast_velocity_decay", "opponent_velocity_decay", "grounding_rate", "confidence_rate", "coast_confidence_decay",
-              open_low=True)
+        _unit(self, "coast_velocity_decay", "opponent_velocity_decay", "grounding_rate", "confidence_rate",
+              "coast_confidence_decay", open_low=True)
         _integers(self, "gallery_size", "n_init", "max_age", "target_max_age", "opponent_max_age", "window")
         _integers(self, "ambiguity_hold", "lock_settle", minimum=0)
         _integers(self, "ambiguity_max_unseen", "rescue_max_unseen")
