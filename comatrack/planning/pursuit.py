@@ -89,8 +89,7 @@ class PursuitProposer:
         if belief is None:
             return hold_waypoints(self.config.horizon)
         target, velocity = self._target_motion(belief)
-        viewpoint = self._viewpoint(target + velocity * self.config.horizon * self.config.dt, inputs) \
-            if self.config.seek_sight else None
+        viewpoint = self._viewpoint(target, velocity, inputs) if self.config.seek_sight else None
         return self._plan(target, velocity, viewpoint)
 
     def sight_plan(self, inputs: ProposerInput) -> np.ndarray | None:
@@ -101,7 +100,7 @@ class PursuitProposer:
         if belief is None:
             return None
         target, velocity = self._target_motion(belief)
-        viewpoint = self._viewpoint(target + velocity * self.config.horizon * self.config.dt, inputs)
+        viewpoint = self._viewpoint(target, velocity, inputs)
         return None if viewpoint is None else self._plan(target, velocity, viewpoint)
 
     def _plan(self, target: np.ndarray, velocity: np.ndarray, viewpoint: np.ndarray | None) -> np.ndarray:
@@ -131,10 +130,12 @@ class PursuitProposer:
         velocity = np.asarray(belief.velocity, float).reshape(2) if self.config.use_velocity else np.zeros(2)
         return target, velocity
 
-    def _viewpoint(self, target: np.ndarray, inputs: ProposerInput) -> np.ndarray | None:
-        """The nearest reachable point (2,) with a clear view of ``target`` when the robot has none; ``None``
-        when the robot sees the target, or no candidate qualifies (then the plain pursuit runs)."""
+    def _viewpoint(self, position: np.ndarray, velocity: np.ndarray, inputs: ProposerInput) -> np.ndarray | None:
+        """The nearest reachable point (2,) with a clear view of the target predicted ``H * dt`` ahead when
+        the robot has none; ``None`` when the robot sees it, or no candidate qualifies (then the plain
+        pursuit runs)."""
         cfg = self.config
+        target = position + velocity * cfg.horizon * cfg.dt
         lidar, angles = np.asarray(inputs.lidar, float).reshape(-1), np.asarray(inputs.lidar_angles, float).reshape(-1)
         if lidar.size == 0 or lidar.shape != angles.shape:
             return None
