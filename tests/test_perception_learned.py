@@ -153,6 +153,18 @@ def test_text_encoder_handles_unknown_words_and_padding() -> None:
 
 
 @pytest.mark.slow
+def test_frames_rendered_by_two_processes_are_those_of_one() -> None:
+    from comatrack.learning.perception_training import TrainArgs, load_frames
+
+    args = dict(episodes=2, duel_episodes=1, every=10, steps=10)
+    one, two = load_frames(TrainArgs(workers=1, **args)), load_frames(TrainArgs(workers=2, **args))
+    assert [(f.episode, f.step) for f in one] == [(f.episode, f.step) for f in two]
+    assert {f.episode for f in one} == {0, 1, 10_000}  # duel identities kept apart from the DT ones
+    for a, b in zip(one, two):
+        np.testing.assert_array_equal(a.obs["rgb"], b.obs["rgb"])
+
+
+@pytest.mark.slow
 def test_training_runs_deterministically_with_tiny_budget(tmp_path: Path) -> None:
     from comatrack.learning.perception_training import TrainArgs, train
 

@@ -1,5 +1,6 @@
 """Pieces of the perception training: threshold calibration, token noise, the clean augmentation grammar,
-stride-2 targets, warm start, BatchNorm folding and the checkpoint's threshold and stride (no simulator)."""
+stride-2 targets, the context levels, the GIoU box loss, warm start, BatchNorm folding and the checkpoint's
+threshold and architecture (no simulator)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ import pytest
 import torch
 
 from comatrack.contract import SEG_PERSON_BASE
-from comatrack.learning.perception_training import calibrate_threshold, detector_targets, token_noise, warm_start
+from comatrack.learning.perception_training import (calibrate_threshold, centre_giou_loss, detector_targets,
+                                                    token_noise, warm_start)
 from comatrack.perception import CNNDetector
 from comatrack.perception.language import tokenize
 from comatrack.perception.networks import STRIDE, UNK, DetectorNet, Vocabulary, fuse_batchnorm
@@ -140,6 +142,43 @@ def test_detector_strides_and_warm_start() -> None:
     torch.testing.assert_close(new.stem[0][0].weight, old.stem[0][0].weight, rtol=0, atol=0)
 
 
+def test_detector_context_levels_and_warm_start_from_the_shallower_one() -> None:
+    x = torch.rand(2, 3, 96, 128)
+    with torch.no_grad():
+        for coarsest in (8, 16):
+            heat, _, _ = DetectorNet(coarsest=coarsest).eval()(x)
+            assert heat.shape == (2, 2, 96 // STRIDE, 128 // STRIDE)
+    with pytest.raises(ValueError, match="coarsest"):
+        DetectorNet(coarsest=32)
+    shallow, deep = DetectorNet(coarsest=8), DetectorNet(coarsest=16)
+    assert warm_start(deep, shallow.state_dict()) == len(shallow.state_dict())  # every older tensor is reused
+    assert set(deep.state_dict()) - set(shallow.state_dict()) >= {"lateral16.weight", "lateral16.bias"}
+
+
+def _centre_maps(boxes: list[tuple[float, float, float, float]]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(log-size, offset, mask) maps (B, ., 1, 1) of one centre cell per box ``(dx, dy, w, h)`` in cells."""
+    b = torch.tensor(boxes, dtype=torch.float32)
+    size = torch.log(b[:, 2:])[:, :, None, None]
+    offset = b[:, :2][:, :, None, None]
+    return size, offset, torch.ones(len(boxes), 1, 1, 1)
+
+
+def test_centre_giou_loss_is_zero_on_the_truth_and_weighs_errors_by_box_size() -> None:
+    truth = _centre_maps([(0.0, 0.0, 1.5, 4.0), (0.0, 0.0, 6.0, 16.0)])
+    assert float(centre_giou_loss(*truth[:2], *truth)) == pytest.approx(0.0, abs=1e-6)
+    shifted = _centre_maps([(0.5, 0.0, 1.5, 4.0), (0.5, 0.0, 6.0, 16.0)])
+    small = float(centre_giou_loss(shifted[0][:1], shifted[1][:1], truth[0][:1], truth[1][:1], truth[2][:1]))
+    large = float(centre_giou_loss(shifted[0][1:], shifted[1][1:], truth[0][1:], truth[1][1:], truth[2][1:]))
+    assert 0.0 < large < small < 2.0  # the same half-cell shift costs a far (small) person more
+    further = _centre_maps([(1.0, 0.0, 1.5, 4.0), (1.0, 0.0, 6.0, 16.0)])
+    assert float(centre_giou_loss(*further[:2], *truth)) > float(centre_giou_loss(*shifted[:2], *truth))
+    size = shifted[0].clone().requires_grad_(True)
+    centre_giou_loss(size, shifted[1], *truth).backward()
+    assert size.grad is not None and torch.count_nonzero(size.grad) > 0
+    empty = torch.zeros(1, 1, 1, 1)
+    assert float(centre_giou_loss(truth[0][:1], truth[1][:1], truth[0][:1], truth[1][:1], empty)) == 0.0
+
+
 def test_detector_uses_the_checkpoint_threshold_and_stride(tmp_path: Path) -> None:
     from comatrack.perception.learned import DEFAULT_CHECKPOINT
     from comatrack.perception.synthetic import SyntheticPerson, SyntheticScene, render
@@ -154,11 +193,16 @@ def test_detector_uses_the_checkpoint_threshold_and_stride(tmp_path: Path) -> No
     # a checkpoint of the other architecture (stride 4, the first one's) loads and decodes at its stride
     other = 4 if state["config"].get("stride", 4) == 2 else 2
     state["detector"] = DetectorNet(stride=other).state_dict()
-    state["config"]["stride"] = other
+    state["config"].update(stride=other, coarsest=DetectorNet().coarsest)
     torch.save(state, tmp_path / "s.pt")
     detector = CNNDetector(checkpoint=str(tmp_path / "s.pt"), threshold=0.01)
     assert detector.models.detector.stride == other
     assert isinstance(detector.detect(render(SyntheticScene(people=(SyntheticPerson(3.0, 0.0),)))), list)
+    # a checkpoint from before the stride-16 level (no "coarsest" in its config) loads as coarsest 8
+    state["detector"] = DetectorNet(stride=4, coarsest=8).state_dict()
+    state["config"] = {k: v for k, v in state["config"].items() if k != "coarsest"} | {"stride": 4}
+    torch.save(state, tmp_path / "old.pt")
+    assert CNNDetector(checkpoint=str(tmp_path / "old.pt")).models.detector.coarsest == 8
     state["config"]["stride"] = 3
     torch.save(state, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="stride"):

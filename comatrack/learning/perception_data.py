@@ -47,7 +47,8 @@ def _people(info: dict[str, Any]) -> dict[int, dict[str, Any]]:
 def iter_frames(suite: str = "dt", split: str = "train", episodes: range | list[int] = range(10),
                 every: int = 3, steps: int = 45, seed: int = 0, wander: float = 0.3) -> Iterator[Frame]:
     """Frames from ``episodes`` of a suite/split: the privileged expert drives (plus ``wander`` random
-    yaw noise so people appear in all views), and every ``every``-th step is kept, up to ``steps``.
+    yaw noise so people appear in all views), and every ``every``-th step is kept, up to ``steps``. An
+    episode's frames depend only on its index and ``seed``.
 
     Episodes are drawn with the generator's ``sample_episode`` (no reference-length run: perception does
     not need it); an episode the simulator fails on is skipped (counted in ``iter_frames.skipped``).
@@ -56,10 +57,10 @@ def iter_frames(suite: str = "dt", split: str = "train", episodes: range | list[
     from comatrack.sim.generate import sample_episode
 
     env = TrackEnv(suite=suite, split=split, observe_segmentation=True)
-    rng = np.random.default_rng(seed)
     iter_frames.skipped = 0  # type: ignore[attr-defined]
     try:
         for index in episodes:
+            rng = np.random.default_rng([seed, int(index)])  # per episode: any split of the range renders the same
             episode = sample_episode(suite, split, int(index), 0)
             buffer = []
             try:

@@ -2,9 +2,10 @@
 
 1. Render labelled frames from the train split (:mod:`comatrack.learning.perception_data`); boxes come
    from the segmentation masks (the oracle), identities and appearance from the privileged info.
-2. Train the centre-heatmap detector on all views (focal loss on the heatmap, L1 on size and offset),
-   then calibrate its heatmap threshold on held-out train-split episodes (never rendered for training,
-   never the val split): the lowest threshold whose precision reaches ``calib_precision``.
+2. Train the centre-heatmap detector on all views (focal loss on the heatmap, L1 on size and offset, and
+   ``1 - GIoU`` of the centre boxes), then calibrate its heatmap threshold on held-out train-split
+   episodes (never rendered for training, never the val split): the lowest threshold whose precision
+   reaches ``calib_precision``.
 3. Train the crop encoder and the text encoder jointly: a supervised-contrastive re-ID loss (same person in
    other frames is positive) plus a text-to-crop InfoNCE (crops whose shirt and trousers match the
    instruction are positive). Instructions come from the train split's ("seen") templates and a
@@ -13,10 +14,9 @@
 4. Save one checkpoint (``torch.load(..., weights_only=True)``): state dicts, vocabulary and config.
 
 Entry point: :func:`main` (``argv`` as for argparse) or :func:`train` with :class:`TrainArgs`. The defaults
-train everything from scratch (about 1680 training frames plus 190 calibration frames, 2090 detector steps,
-2000 encoder steps). The shipped checkpoint (``comatrack/perception/data/perception_cnn.pt``) was made with
-``--init <first checkpoint> --stride 4 --detector-epochs 0 --threads 1``: the first checkpoint's detector
-and crop encoder kept, the threshold calibrated, the text encoder retrained (README, "Learned stages").
+train everything from scratch (about 6,700 training frames from 360 DT and 60 duel-random train episodes,
+190 calibration frames, about 10,000 detector steps, 2,000 encoder steps) and, run with ``--threads 1``,
+make the shipped checkpoint (``comatrack/perception/data/perception_cnn.pt``; README, "Learned stages").
 Results are bit-identical for the same frames and ``threads`` (``workers`` does not change them). On a
 shared, oversubscribed machine ``--threads 1`` is several times faster than 2 (thread barriers stall).
 """
@@ -50,9 +50,9 @@ class TrainArgs:
 
     out: str = str(DEFAULT_CHECKPOINT)
     """where to write the checkpoint"""
-    episodes: int = 90
+    episodes: int = 360
     """train-split DT episodes to render"""
-    duel_episodes: int = 15
+    duel_episodes: int = 60
     """train-split duel-random episodes to render (robots in view)"""
     every: int = 4
     """keep every n-th control step"""
@@ -64,18 +64,24 @@ class TrainArgs:
     """calibrated threshold: the lowest whose precision on the held-out frames reaches this"""
     cache: str = ""
     """pickle file caching the rendered frames (empty: no cache; calibration frames go to <cache>.calib)"""
-    detector_epochs: int = 10
+    detector_epochs: int = 12
     """passes over the views for the detector (0 with ``init``: keep its detector, only calibrate)"""
     embed_steps: int = 2000
     """optimiser steps of the crop/text encoders"""
     batch: int = 32
     """detector batch size (views)"""
+    giou_weight: float = 1.0
+    """weight of the ``1 - GIoU`` box loss at the centre cells, beside the L1 size and offset terms"""
     lr: float = 3e-3
     """Adam learning rate"""
     dim: int = 32
     """embedding size"""
     stride: int = STRIDE
     """detector output stride: 4 (the shipped architecture) or 2 (an extra stride-2 path for far people)"""
+    coarsest: int = 16
+    """coarsest detector level: 16 (the shipped architecture: whole-body context for near people) or 8"""
+    width: int = 24
+    """detector channels at stride 4 (twice that at strides 8 and 16)"""
     min_height: float = 6.0
     """smallest box (px) used for crops"""
     seed: int = 0
@@ -89,8 +95,8 @@ class TrainArgs:
     """1: with ``init``, keep the warm-started detector layers fixed and train only the new stride-2 path
     and the heads (a fraction of the compute of a full detector run)"""
     workers: int = 2
-    """1: the stages one after the other; 2: the encoder stage in a second process beside the detector's
-    (same result)"""
+    """1: everything in this process; 2: frames rendered by two processes, and the encoder stage in a second
+    process beside the detector's (same result)"""
 
 
 # --- data ---------------------------------------------------------------------------------------------
@@ -113,20 +119,35 @@ def load_calibration_frames(args: TrainArgs) -> list:
     return frames
 
 
+def _render(job: tuple[str, range, int, int, int]) -> list:
+    from comatrack.learning.perception_data import collect
+
+    suite, episodes, every, steps, seed = job
+    return collect(suite, "train", episodes, every=every, steps=steps, seed=seed)
+
+
 def load_frames(args: TrainArgs) -> list:
-    """Rendered train frames (from the cache when it exists)."""
+    """Rendered train frames (from the cache when it exists); ``workers`` processes render chunks of the
+    episodes (the same frames as one process: an episode's frames depend only on its index and seed)."""
     if args.cache and Path(args.cache).exists():
         with open(args.cache, "rb") as handle:
             return pickle.load(handle)
-    from comatrack.learning.perception_data import collect
-
-    frames = collect("dt", "train", range(args.episodes), every=args.every, steps=args.steps, seed=args.seed)
+    chunks = np.array_split(np.arange(args.episodes), max(1, args.workers))
+    jobs = [("dt", range(int(c[0]), int(c[-1]) + 1), args.every, args.steps, args.seed) for c in chunks if len(c)]
     if args.duel_episodes:
-        duel = collect("duel-random", "train", range(args.duel_episodes), every=args.every, steps=args.steps,
-                       seed=args.seed)
-        for frame in duel:  # keep identities (episode, seg id) distinct from the DT episodes'
+        jobs.append(("duel-random", range(args.duel_episodes), args.every, args.steps, args.seed))
+    if args.workers > 1 and len(jobs) > 1:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+            parts = pool.map(_render, jobs, chunksize=1)
+    else:
+        parts = [_render(job) for job in jobs]
+    frames = [frame for part in parts[: len(parts) - bool(args.duel_episodes)] for frame in part]
+    if args.duel_episodes:
+        for frame in parts[-1]:  # keep identities (episode, seg id) distinct from the DT episodes'
             frame.episode += 10_000
-        frames += duel
+        frames += parts[-1]
     if args.cache:
         with open(args.cache, "wb") as handle:
             pickle.dump(frames, handle)
@@ -258,6 +279,33 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pos_loss.sum() + neg_loss.sum()) / pos.sum().clamp(min=1.0)
 
 
+def centre_giou_loss(size: torch.Tensor, offset: torch.Tensor, target_size: torch.Tensor,
+                     target_offset: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean ``1 - GIoU`` of the boxes decoded at the centre cells (``mask`` (B, 1, h, w)); sizes are
+    log-sizes and offsets sub-cell shifts, both in cells, as the detector predicts them. The L1 terms
+    weigh a 1 px error the same on a far person as on a near one; this one weighs it by the box's size,
+    as the IoU >= 0.5 detection criterion does."""
+    cells = mask[:, 0] > 0
+    if not cells.any():
+        return size.sum() * 0.0
+
+    def corners(log_size: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+        wh = torch.exp(log_size.clamp(-3, 4)).permute(0, 2, 3, 1)[cells]
+        xy = shift.permute(0, 2, 3, 1)[cells]
+        return torch.cat([xy - wh / 2, xy + wh / 2], dim=1)
+
+    a, b = corners(size, offset), corners(target_size, target_offset)
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    inter = ((torch.minimum(a[:, 2], b[:, 2]) - torch.maximum(a[:, 0], b[:, 0])).clamp(min=0)
+             * (torch.minimum(a[:, 3], b[:, 3]) - torch.maximum(a[:, 1], b[:, 1])).clamp(min=0))
+    union = area_a + area_b - inter
+    hull = ((torch.maximum(a[:, 2], b[:, 2]) - torch.minimum(a[:, 0], b[:, 0]))
+            * (torch.maximum(a[:, 3], b[:, 3]) - torch.minimum(a[:, 1], b[:, 1])))
+    giou = inter / union - (hull - union) / hull
+    return (1.0 - giou).mean()
+
+
 def supcon(query: torch.Tensor, keys: torch.Tensor, positive: torch.Tensor, temperature: float = 0.1,
            self_mask: torch.Tensor | None = None) -> torch.Tensor:
     """Supervised contrastive loss: mean -log p(positive) over each query's positives (N, M bool)."""
@@ -306,6 +354,8 @@ def train_detector(net: DetectorNet, images: np.ndarray, targets: dict[str, np.n
         norm = mask.sum().clamp(min=1.0)
         loss = (focal_loss(heat, t["heat"]) + (F.l1_loss(size, t["size"], reduction="none") * mask).sum() / norm
                 + (F.l1_loss(offset, t["offset"], reduction="none") * mask).sum() / norm)
+        if args.giou_weight:
+            loss = loss + args.giou_weight * centre_giou_loss(size, offset, t["size"], t["offset"], mask)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -489,7 +539,7 @@ def train(args: TrainArgs, log=print) -> dict:
     crops = None if worker is not None else build_crop_set(frames, args.min_height)
     del frames
     log(f"{len(images)} views")
-    detector = DetectorNet(stride=args.stride)
+    detector = DetectorNet(width=args.width, stride=args.stride, coarsest=args.coarsest)
     init = load_init(args)
     if init is not None:
         log(f"warm start: {warm_start(detector, init['detector'])} detector tensors from {args.init}")
@@ -511,7 +561,7 @@ def train(args: TrainArgs, log=print) -> dict:
     checkpoint = {
         "detector": detector.state_dict(), **encoders,
         "config": {"dim": args.dim, "vocab_size": len(encoders["vocab"]), "threshold": threshold,
-                   "stride": detector.stride},
+                   "stride": detector.stride, "coarsest": detector.coarsest, "width": args.width},
         "args": {k: v for k, v in asdict(args).items()},
     }
     out = Path(args.out)

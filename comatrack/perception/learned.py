@@ -50,10 +50,15 @@ def load_models(path: str | Path = DEFAULT_CHECKPOINT) -> LearnedModels:
     state = torch.load(path, map_location="cpu", weights_only=True)
     vocab = Vocabulary(list(state["vocab"])[2:])
     dim = int(state["config"]["dim"])
-    stride = int(state["config"].get("stride", 4))  # checkpoints before the stride-2 detector: 4
-    if stride not in (2, 4):
-        raise ValueError(f"checkpoint {path} has a stride-{stride} detector; only 2 and 4 are built")
-    detector, crop, text = DetectorNet(stride=stride), CropEncoder(dim), TextEncoder(len(vocab), dim)
+    config = state["config"]
+    shape = {"stride": int(config.get("stride", 4)),  # checkpoints before the stride-2 option: 4
+             "coarsest": int(config.get("coarsest", 8)),  # before the stride-16 level: 8
+             "width": int(config.get("width", 24))}  # before the width option: 24
+    try:
+        detector = DetectorNet(**shape)
+    except ValueError as error:
+        raise ValueError(f"checkpoint {path} has a detector this version cannot build: {error}") from None
+    crop, text = CropEncoder(dim), TextEncoder(len(vocab), dim)
     detector.load_state_dict(state["detector"])
     crop.load_state_dict(state["crop"])
     text.load_state_dict(state["text"])

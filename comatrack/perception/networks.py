@@ -4,8 +4,9 @@ Shapes: images (B, 3, H, W) float in [0, 1]; the detector predicts at its ``stri
 ``STRIDE``, the shipped checkpoint's; or 2): ``heat`` (B, C, H/s, W/s) logits for C = 2 classes (person,
 robot), ``size`` (B, 2, H/s, W/s) box log-size ``log(w / s), log(h / s)``, ``offset`` (B, 2, H/s, W/s)
 sub-cell centre offset in cells. Stride 2 adds a stride-2 path for far people (3-7 px wide at 128x96,
-where half the stride-4 misses are boxes with IoU 0.1-0.5); in a 4-epoch warm start it did not yet beat
-stride 4 on held-out train frames, so it is an option, not the default.
+where half the stride-4 misses are boxes with IoU 0.1-0.5); trained from scratch beside stride 4 (30
+epochs, same data) it reached val recall 0.836 at precision 0.937 against stride 4's 0.851 at 0.924, at
+more cost per frame, so it is an option, not the default.
 Crops (N, 3, CROP_H, CROP_W) float in [0, 1] -> embeddings (N, D); token ids (N, T) int64 -> (N, D);
 both L2-normalised so a dot product is the cosine similarity.
 """
@@ -34,18 +35,24 @@ def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequent
 class DetectorNet(nn.Module):
     """Centre-heatmap detector (CenterNet-style), run on all views as one batch.
 
-    A small feature pyramid: stride-8 context added to stride-4 features, then (``stride=2``) added to the
-    stride-2 stem features, and the heads read the stride-``stride`` map. ``stride=4`` is the first
-    checkpoint's architecture (same layer names, no stride-2 path)."""
+    A small feature pyramid, top-down: stride-16 context (``coarsest=16``) added to the stride-8 features,
+    those added to the stride-4 features, then (``stride=2``) to the stride-2 stem features; the heads read
+    the stride-``stride`` map. ``coarsest=8``, ``stride=4`` is the first checkpoints' architecture (same
+    layer names, without ``deep16``/``lateral16``); the shipped one is ``coarsest=16``, ``stride=4``."""
 
-    def __init__(self, width: int = 24, fine: int = 16, stride: int = STRIDE) -> None:
+    def __init__(self, width: int = 24, fine: int = 16, stride: int = STRIDE, coarsest: int = 16) -> None:
         super().__init__()
         if stride not in (2, 4):
             raise ValueError(f"stride must be 2 or 4, got {stride}")
-        self.stride = stride
+        if coarsest not in (8, 16):
+            raise ValueError(f"coarsest must be 8 or 16, got {coarsest}")
+        self.stride, self.coarsest = stride, coarsest
         w = width
         self.stem = nn.Sequential(_conv(3, fine, 2), _conv(fine, w, 2), _conv(w, w))  # strides 2, 4, 4
         self.deep = nn.Sequential(_conv(w, 2 * w, 2), _conv(2 * w, 2 * w, dilation=2))  # stride 8
+        if coarsest == 16:  # whole-body context for near people (receptive field ~60 -> ~150 px)
+            self.deep16 = nn.Sequential(_conv(2 * w, 2 * w, 2), _conv(2 * w, 2 * w, dilation=2))
+            self.lateral16 = nn.Conv2d(2 * w, 2 * w, 1)
         self.lateral = nn.Conv2d(2 * w, w, 1)
         self.neck = _conv(w, w)
         if stride == 2:
@@ -62,6 +69,8 @@ class DetectorNet(nn.Module):
         f2 = self.stem[0](x)
         f4 = self.stem[2](self.stem[1](f2))
         f8 = self.deep(f4)
+        if self.coarsest == 16:
+            f8 = f8 + F.interpolate(self.lateral16(self.deep16(f8)), size=f8.shape[-2:], mode="nearest")
         f4 = self.neck(f4 + F.interpolate(self.lateral(f8), size=f4.shape[-2:], mode="nearest"))
         if self.stride == 4:
             out = self.head(f4)
