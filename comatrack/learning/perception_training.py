@@ -120,6 +120,7 @@ def load_calibration_frames(args: TrainArgs) -> list:
 
 
 def _render(job: tuple[str, range, int, int, int]) -> list:
+    """Frames of one ``(suite, episodes, every, steps, seed)`` job of the train split (a pool task)."""
     from comatrack.learning.perception_data import collect
 
     suite, episodes, every, steps, seed = job
