@@ -12,7 +12,7 @@ not change who was detected; ``--radius R`` relabels by floor position within R 
 episodes through ``kalman`` and ``none`` and prints the fraction of steps on the true target (and the
 strict fraction, where a coasting lock counts only while the target is undetected), identity switches per
 episode and belief position error. E.g. ``python benchmarks/memory.py --sim at --detector oracle
---episodes 20 --cache /tmp/at_oracle.npz`` (10-25 s an episode on one core; with ``--cache`` the
+--episodes 20 --cache /tmp/at_oracle.npz`` (10-25 s an episode with the oracle on one core; with ``--cache`` the
 recording is saved, and replayed in seconds on the next run). This script joins sim and stages; the memory
 package itself never imports sim.
 """
@@ -157,6 +157,9 @@ def main() -> None:
     parser.add_argument("--per-episode", action="store_true", help="print each episode's --sim metrics")
     args = parser.parse_args()
     if args.sim:
+        import torch
+
+        torch.set_num_threads(1)  # the learned detector; more threads only contend on a shared machine
         sim_identity(args)
         return
     episode = stream(args.steps)
