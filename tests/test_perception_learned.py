@@ -165,6 +165,27 @@ def test_frames_rendered_by_two_processes_are_those_of_one() -> None:
 
 
 @pytest.mark.slow
+def test_opponent_views_label_the_trackers_own_body_as_a_robot() -> None:
+    from comatrack.learning.perception_data import collect
+    from comatrack.perception.oracle import mask_boxes, seg_label
+
+    plain = collect("duel-random", "train", range(1), every=10, steps=30, seed=0)
+    both = collect("duel-random", "train", range(1), every=10, steps=30, seed=0, opponent_views=True)
+    assert len(both) == 2 * len(plain)
+    for a, b in zip(plain, both[::2]):  # the tracker's frames are unchanged
+        np.testing.assert_array_equal(a.obs["rgb"], b.obs["rgb"])
+
+    def robots(frame):
+        return {sid for view in frame.obs["segmentation"] for sid, _, _ in mask_boxes(view, 4) if seg_label(sid) == "robot"}
+
+    tracker_sees = set().union(*(robots(f) for f in both[::2]))
+    opponent_sees = set().union(*(robots(f) for f in both[1::2]))
+    assert tracker_sees and opponent_sees and tracker_sees.isdisjoint(opponent_sees)  # each sees the other
+    first_person = next(iter(both[0].people))
+    assert not np.allclose(both[0].people[first_person]["xy"], both[1].people[first_person]["xy"])
+
+
+@pytest.mark.slow
 def test_training_runs_deterministically_with_tiny_budget(tmp_path: Path) -> None:
     from comatrack.learning.perception_training import TrainArgs, train
 

@@ -38,23 +38,28 @@ class Frame:
         return Observation.from_dict(self.obs, step=self.step)
 
 
-def _people(info: dict[str, Any]) -> dict[int, dict[str, Any]]:
-    pose = np.asarray(info["robot_pose"], dtype=float)
+def _people(info: dict[str, Any], pose: np.ndarray | None = None) -> dict[int, dict[str, Any]]:
+    """Seg id -> floor position in the frame of the robot at ``pose`` (the tracker's by default) and look."""
+    pose = np.asarray(info["robot_pose"] if pose is None else pose, dtype=float)
     return {int(p["seg_id"]): {"xy": world_to_body(np.asarray(p["position"], dtype=float), pose),
                                "appearance": dict(p["appearance"])} for p in info["people"]}
 
 
 def iter_frames(suite: str = "dt", split: str = "train", episodes: range | list[int] = range(10),
-                every: int = 3, steps: int = 45, seed: int = 0, wander: float = 0.3) -> Iterator[Frame]:
+                every: int = 3, steps: int = 45, seed: int = 0, wander: float = 0.3,
+                opponent_views: bool = False) -> Iterator[Frame]:
     """Frames from ``episodes`` of a suite/split: the privileged expert drives (plus ``wander`` random
     yaw noise so people appear in all views), and every ``every``-th step is kept, up to ``steps``. An
-    episode's frames depend only on its index and ``seed``.
+    episode's frames depend only on its index and ``seed``. ``opponent_views``: in suites with an
+    opponent, each kept step also gives a frame from the opponent's cameras (the tracker's own body is
+    never in its own views, so without these it is never labelled).
 
     Episodes are drawn with the generator's ``sample_episode`` (no reference-length run: perception does
     not need it); an episode the simulator fails on is skipped (counted in ``iter_frames.skipped``).
     """
     from comatrack.sim import TrackEnv
     from comatrack.sim.generate import sample_episode
+    from comatrack.sim.tracking import OPPONENT
 
     env = TrackEnv(suite=suite, split=split, observe_segmentation=True)
     iter_frames.skipped = 0  # type: ignore[attr-defined]
@@ -69,9 +74,14 @@ def iter_frames(suite: str = "dt", split: str = "train", episodes: range | list[
                 expert.reset()
                 for step in range(steps + 1):
                     if step % every == 0:
+                        phrasing = str(episode.instruction_phrasing or "seen")
                         buffer.append(Frame(obs=dict(obs), people=_people(info), target=int(info["target_seg_id"]),
-                                            episode=int(index), step=step,
-                                            phrasing=str(episode.instruction_phrasing or "seen")))
+                                            episode=int(index), step=step, phrasing=phrasing))
+                        if opponent_views and OPPONENT in env.sim.robots:
+                            seen, _ = env.sim.observe(OPPONENT)
+                            buffer.append(Frame(obs=dict(seen), people=_people(info, env.sim.robots[OPPONENT].pose),
+                                                target=int(info["target_seg_id"]), episode=int(index), step=step,
+                                                phrasing=phrasing))
                     action = np.asarray(expert(obs, info), dtype=float)
                     action[2] = np.clip(action[2] + rng.normal(0.0, wander), -1.0, 1.0)
                     obs, _, terminated, truncated, info = env.step(action)

@@ -54,6 +54,9 @@ class TrainArgs:
     """train-split DT episodes to render"""
     duel_episodes: int = 60
     """train-split duel-random episodes to render (robots in view)"""
+    opponent_views: int = 0
+    """1: duel episodes also give frames from the opponent's cameras, so the tracker's own (grey) body is
+    labelled "robot" too (without them the opponent's perception never learns to see the tracker)"""
     every: int = 4
     """keep every n-th control step"""
     steps: int = 60
@@ -119,12 +122,13 @@ def load_calibration_frames(args: TrainArgs) -> list:
     return frames
 
 
-def _render(job: tuple[str, range, int, int, int]) -> list:
-    """Frames of one ``(suite, episodes, every, steps, seed)`` job of the train split (a pool task)."""
+def _render(job: tuple[str, range, int, int, int, bool]) -> list:
+    """Frames of one ``(suite, episodes, every, steps, seed, opponent_views)`` job of the train split (a
+    pool task)."""
     from comatrack.learning.perception_data import collect
 
-    suite, episodes, every, steps, seed = job
-    return collect(suite, "train", episodes, every=every, steps=steps, seed=seed)
+    suite, episodes, every, steps, seed, opponent_views = job
+    return collect(suite, "train", episodes, every=every, steps=steps, seed=seed, opponent_views=opponent_views)
 
 
 def load_frames(args: TrainArgs) -> list:
@@ -134,9 +138,11 @@ def load_frames(args: TrainArgs) -> list:
         with open(args.cache, "rb") as handle:
             return pickle.load(handle)
     chunks = np.array_split(np.arange(args.episodes), max(1, args.workers))
-    jobs = [("dt", range(int(c[0]), int(c[-1]) + 1), args.every, args.steps, args.seed) for c in chunks if len(c)]
+    jobs = [("dt", range(int(c[0]), int(c[-1]) + 1), args.every, args.steps, args.seed, False)
+            for c in chunks if len(c)]
     if args.duel_episodes:
-        jobs.append(("duel-random", range(args.duel_episodes), args.every, args.steps, args.seed))
+        jobs.append(("duel-random", range(args.duel_episodes), args.every, args.steps, args.seed,
+                     bool(args.opponent_views)))
     if args.workers > 1 and len(jobs) > 1:
         import multiprocessing
 
