@@ -67,6 +67,7 @@ def iter_frames(suite: str = "dt", split: str = "train", episodes: range | list[
         for index in episodes:
             rng = np.random.default_rng([seed, int(index)])  # per episode: any split of the range renders the same
             episode = sample_episode(suite, split, int(index), 0)
+            phrasing = str(episode.instruction_phrasing or "seen")
             buffer = []
             try:
                 obs, info = env.reset(seed=seed, options={"episode": episode})
@@ -74,7 +75,6 @@ def iter_frames(suite: str = "dt", split: str = "train", episodes: range | list[
                 expert.reset()
                 for step in range(steps + 1):
                     if step % every == 0:
-                        phrasing = str(episode.instruction_phrasing or "seen")
                         buffer.append(Frame(obs=dict(obs), people=_people(info), target=int(info["target_seg_id"]),
                                             episode=int(index), step=step, phrasing=phrasing))
                         if opponent_views and OPPONENT in env.sim.robots:

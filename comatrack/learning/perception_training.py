@@ -138,11 +138,11 @@ def load_frames(args: TrainArgs) -> list:
         with open(args.cache, "rb") as handle:
             return pickle.load(handle)
     chunks = np.array_split(np.arange(args.episodes), max(1, args.workers))
-    jobs = [("dt", range(int(c[0]), int(c[-1]) + 1), args.every, args.steps, args.seed, False)
-            for c in chunks if len(c)]
-    if args.duel_episodes:
-        jobs.append(("duel-random", range(args.duel_episodes), args.every, args.steps, args.seed,
-                     bool(args.opponent_views)))
+    dt_jobs = [("dt", range(int(c[0]), int(c[-1]) + 1), args.every, args.steps, args.seed, False)
+               for c in chunks if len(c)]
+    duel_jobs = [("duel-random", range(args.duel_episodes), args.every, args.steps, args.seed,
+                  bool(args.opponent_views))] if args.duel_episodes else []
+    jobs = dt_jobs + duel_jobs
     if args.workers > 1 and len(jobs) > 1:
         import multiprocessing
 
@@ -150,11 +150,11 @@ def load_frames(args: TrainArgs) -> list:
             parts = pool.map(_render, jobs, chunksize=1)
     else:
         parts = [_render(job) for job in jobs]
-    frames = [frame for part in parts[: len(parts) - bool(args.duel_episodes)] for frame in part]
-    if args.duel_episodes:
-        for frame in parts[-1]:  # keep identities (episode, seg id) distinct from the DT episodes'
+    frames = [frame for part in parts[: len(dt_jobs)] for frame in part]
+    for part in parts[len(dt_jobs):]:
+        for frame in part:  # keep identities (episode, seg id) distinct from the DT episodes'
             frame.episode += 10_000
-        frames += parts[-1]
+        frames += part
     if args.cache:
         with open(args.cache, "wb") as handle:
             pickle.dump(frames, handle)
