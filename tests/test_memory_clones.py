@@ -1,8 +1,9 @@
 """Failure modes of identity under look-alike clones (the AT suite), each on a synthetic stream with known
 ground truth: a thrown floor point taken by a long-coasting track, a coasting target taken by a clone that
 appears at the edge of its broad gate, re-acquisition onto someone tracked all along, an assignment forced
-to pair every track, and one outlier dragging a track. Each test also runs the memory with the fix turned
-off, so it shows the failure it guards against."""
+to pair every track, one outlier dragging a track, and a held pair of clones freezing the target. Where the
+fix has a switch, the test also runs the memory with it turned off, so it shows the failure it guards
+against."""
 
 from __future__ import annotations
 
@@ -122,6 +123,31 @@ def test_lost_lock_is_reacquired_on_a_newcomer_not_on_someone_tracked_all_along(
     outputs = run_memory(memory, episode, selection="first_in_view")
     assert lock_matched_ids(episode, outputs)[0] == 0
     assert all(i == 0 for i in lock_matched_ids(episode, outputs)[30:])
+
+
+# -- a held pair of clones next to the target ---------------------------------------------------------------
+def held_pair_episode(seed: int, steps: int = 30) -> Episode:
+    """The target stands at (2.4, 0). Two clones walk into one spot 0.72 m from it, (3.0, 0.4), at step 10,
+    one hiding the other there (their tracks are held as ambiguous), and both are hidden from step 14."""
+    rng = np.random.default_rng(seed)
+    look = appearance(rng)
+    target = Walker(0, line((2.4, 0.0), (0.0, 0.0), steps), look)
+    a = Walker(1, line((3.0, 1.4), (0.0, -1.0), steps), look)
+    b = Walker(2, line((4.0, 0.4), (-1.0, 0.0), steps), look)
+    a.path[10:], b.path[10:] = a.path[10], b.path[10]
+    b.visible = np.arange(steps) < 10
+    a.visible = np.arange(steps) < 14
+    return render([target, a, b], static_robot(steps), rng, target_id=0, noise=QUIET)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_a_held_pair_of_clones_does_not_freeze_the_target_next_to_them(seed: int) -> None:
+    """Once the clones are hidden, their held tracks coast with broadening predictions; they may keep
+    contesting each other, but not the target's detection, which the target's track keeps matching (before
+    the fix the target coasted for the rest of the hold on 9 of 10 seeds)."""
+    episode = held_pair_episode(seed)
+    outputs = run_memory(KalmanMemory(), episode, selection="first_in_view")
+    assert lock_matched_ids(episode, outputs) == [0] * len(episode)
 
 
 # -- assignment: a track may stay unmatched ------------------------------------------------------------------

@@ -74,7 +74,8 @@ class KalmanMemoryConfig:
     ambiguity_hold: int = 8
     """Most consecutive steps a track may be held back as ambiguous before it commits (0: never hold)."""
     ambiguity_max_unseen: int = 3
-    """Only tracks seen within this many steps (or already held) can make a match ambiguous."""
+    """Only tracks seen within this many steps can make a match ambiguous (a held track also beyond it, but
+    only the match of a track held with it)."""
     cascade: bool = True
     """Match confirmed tracks in order of steps unseen (DeepSORT's matching cascade) instead of all at once."""
     rescue_distance: float = 0.5

@@ -168,11 +168,18 @@ class MultiObjectTracker:
             for k in live:
                 if k == i or evidence[k, j] >= INFEASIBLE:
                     continue
+                # a held track contests beyond ``ambiguity_max_unseen`` only a track held with it, and the
+                # evidence it gathered while held weighs only there: a held clone's broadening prediction
+                # and past costs say nothing about a detection a well-tracked person just matched
+                together = bool(self.tracks[i].ambiguous_steps and self.tracks[k].ambiguous_steps)
+                if not together and self.tracks[k].time_since_update > cfg.ambiguity_max_unseen:
+                    continue
+                e = evidence if together else cost
                 l = col_of.get(k)
                 if l is None:
-                    gap = evidence[k, j] - evidence[i, j]
-                elif evidence[i, l] < INFEASIBLE:
-                    gap = evidence[i, l] + evidence[k, j] - evidence[i, j] - evidence[k, l]
+                    gap = e[k, j] - e[i, j]
+                elif e[i, l] < INFEASIBLE:
+                    gap = e[i, l] + e[k, j] - e[i, j] - e[k, l]
                 else:
                     continue
                 if gap < margin:
