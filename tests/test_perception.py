@@ -354,3 +354,22 @@ def test_detection_scoring_counts_hits_misses_and_false_alarms() -> None:
     assert (stats.tp, stats.fp, stats.fn) == (1, 1, 1)
     summary = stats.summary()
     assert summary["precision"] == pytest.approx(0.5) and summary["recall"] == pytest.approx(0.5)
+
+
+def test_detection_scoring_of_robots_counts_only_robots() -> None:
+    from comatrack.learning.perception_eval import DetectionStats, score_detections
+
+    people = (SyntheticPerson(3.0, 0.5, "red", "black"),)
+    frame = _frame(render(_scene(*people, robots=(SyntheticRobot(2.0, -1.0), SyntheticRobot(-2.5, 0.5)))), people)
+    dets = OracleDetector().detect(frame.observation)
+    robots = [d for d in dets if d.label == "robot"]
+    assert len(robots) == 2
+    stats = DetectionStats()
+    score_detections(frame, dets, stats, label="robot")
+    assert (stats.tp, stats.fp, stats.fn) == (2, 0, 0) and not stats.floor_errors
+    stats = DetectionStats()
+    score_detections(frame, [d for d in dets if d is not robots[0]], stats, label="robot")
+    assert (stats.tp, stats.fp, stats.fn) == (1, 0, 1)
+    people_only = DetectionStats()
+    score_detections(frame, dets, people_only)
+    assert (people_only.tp, people_only.fp, people_only.fn) == (1, 0, 0)

@@ -2,7 +2,8 @@
 
 Figures, per family (oracle, classical, cnn):
 * detection precision/recall: per view, IoU >= 0.5 against the segmentation boxes of people at least
-  ``min_height`` px tall (smaller people and predictions on them are ignored);
+  ``min_height`` px tall (smaller people and predictions on them are ignored); the same for robots
+  (``robot_precision``/``robot_recall``, in frames with robots in view: the duel suites);
 * floor-point error (m): fused detection vs. the person's true floor position, median and 90th percentile;
 * re-ID rank-1: a person in a later frame vs. the people of an earlier frame of the episode (oracle boxes);
 * grounding top-1: frames with the target and at least one other person visible, oracle boxes, split by the
@@ -34,10 +35,10 @@ FAMILIES: dict[str, tuple[str, str, str]] = {
 """Family -> (detector, embedder, grounder) registry names."""
 
 
-def truth_boxes(frame, view_index: int) -> list[tuple[int, np.ndarray]]:
-    """``(seg_id, box)`` of every person in one view's mask."""
+def truth_boxes(frame, view_index: int, label: str = "person") -> list[tuple[int, np.ndarray]]:
+    """``(seg_id, box)`` of every object of ``label`` ("person" or "robot") in one view's mask."""
     seg = frame.obs["segmentation"][view_index]
-    return [(sid, box) for sid, box, _ in mask_boxes(seg, 1) if seg_label(sid) == "person"]
+    return [(sid, box) for sid, box, _ in mask_boxes(seg, 1) if seg_label(sid) == label]
 
 
 @dataclass
@@ -57,14 +58,15 @@ class DetectionStats:
 
 
 def score_detections(frame, detections: Sequence[Detection], stats: DetectionStats, min_height: float = 8.0,
-                     iou_threshold: float = 0.5) -> dict[int, Detection]:
-    """Update ``stats`` with one frame; returns seg id -> the fused detection matched to that person."""
+                     iou_threshold: float = 0.5, label: str = "person") -> dict[int, Detection]:
+    """Update ``stats`` with one frame's ``label`` objects; returns seg id -> the fused detection matched to
+    that object (floor errors are kept for people)."""
     from comatrack.contract import VIEWS
 
     matched: dict[int, Detection] = {}
     for v, view in enumerate(VIEWS):
-        truth = truth_boxes(frame, v)
-        preds = [(det, part[1]) for det in detections if det.label == "person"
+        truth = truth_boxes(frame, v, label)
+        preds = [(det, part[1]) for det in detections if det.label == label
                  for part in det.extra.get("parts", ((det.view, det.box),)) if part[0] == view]
         if not truth and not preds:
             continue
@@ -87,7 +89,7 @@ def score_detections(frame, detections: Sequence[Detection], stats: DetectionSta
                     stats.fp += 1
         stats.fn += int(np.sum(big & ~used))
     for sid, det in matched.items():
-        if det.floor_xy is not None and sid in frame.people:
+        if label == "person" and det.floor_xy is not None and sid in frame.people:
             stats.floor_errors.append(float(np.linalg.norm(det.floor_xy - frame.people[sid]["xy"])))
     return matched
 
@@ -144,7 +146,7 @@ def evaluate_family(frames: list, family: str, min_height: float = 8.0) -> dict[
     detector = registry.build("detector", det_name)
     embedder = registry.build("embedder", emb_name)
     grounder = registry.build("grounder", gr_name)
-    stats = DetectionStats()
+    stats, robots = DetectionStats(), DetectionStats()
     latencies = []
     e2e = {}
     for frame in frames:
@@ -154,6 +156,7 @@ def evaluate_family(frames: list, family: str, min_height: float = 8.0) -> dict[
         scores = grounder.score(obs.instruction, obs, dets)
         latencies.append(time.perf_counter() - t)
         matched = score_detections(frame, dets, stats, min_height)
+        score_detections(frame, dets, robots, min_height, label="robot")
         visible = {sid for sid, _ in (p for v in range(4) for p in truth_boxes(frame, v))}
         if frame.target in visible and len(visible) >= 2 and len(dets):
             best = dets[int(np.argmax(scores))]
@@ -165,6 +168,9 @@ def evaluate_family(frames: list, family: str, min_height: float = 8.0) -> dict[
            "grounding_oracle_boxes": grounding_top1(frames, embedder, grounder),
            "grounding_end_to_end": {k: (v[0] / max(v[1], 1), v[1]) for k, v in e2e.items()},
            "latency_ms_mean": 1e3 * float(np.mean(latencies)), "latency_ms_median": 1e3 * float(np.median(latencies))}
+    if robots.tp + robots.fn:
+        r = robots.summary()
+        out.update(robot_precision=r["precision"], robot_recall=r["recall"], robot_boxes=robots.tp + robots.fn)
     return out
 
 
@@ -192,7 +198,8 @@ def main(argv: list[str] | None = None) -> int:
 
         frames = collect(args.suite, args.split, range(args.episodes), every=args.every, steps=args.steps,
                          seed=args.seed)
-    print(json.dumps({"frames": len(frames), "suite": args.suite, "split": args.split}))
+    source = {"source": args.frames} if args.frames else {"suite": args.suite, "split": args.split}
+    print(json.dumps({"frames": len(frames), **source}))
     for family in args.families.split(","):
         print(json.dumps(evaluate_family(frames, family.strip(), args.min_height)), flush=True)
     return 0
