@@ -14,8 +14,9 @@
 4. Save one checkpoint (``torch.load(..., weights_only=True)``): state dicts, vocabulary and config.
 
 Entry point: :func:`main` (``argv`` as for argparse) or :func:`train` with :class:`TrainArgs`. The defaults
-train everything from scratch (about 6,700 training frames from 360 DT and 60 duel-random train episodes,
-190 calibration frames, about 10,000 detector steps, 2,000 encoder steps) and, run with ``--threads 1``,
+train everything from scratch (about 7,600 training frames from 360 DT and 60 duel-random train episodes,
+the duel ones from both robots' cameras; 190 calibration frames, about 11,400 detector steps, 2,000
+encoder steps) and, run with ``--threads 1``,
 make the shipped checkpoint (``comatrack/perception/data/perception_cnn.pt``; README, "Learned stages").
 Results are bit-identical for the same frames and ``threads`` (``workers`` does not change them). On a
 shared, oversubscribed machine ``--threads 1`` is several times faster than 2 (thread barriers stall).
@@ -54,9 +55,10 @@ class TrainArgs:
     """train-split DT episodes to render"""
     duel_episodes: int = 60
     """train-split duel-random episodes to render (robots in view)"""
-    opponent_views: int = 0
+    opponent_views: int = 1
     """1: duel episodes also give frames from the opponent's cameras, so the tracker's own (grey) body is
-    labelled "robot" too (without them the opponent's perception never learns to see the tracker)"""
+    labelled "robot" too (0: tracker frames only; then the opponent's perception never learns to see the
+    tracker, and in duel-competitive it drives into it)"""
     every: int = 4
     """keep every n-th control step"""
     steps: int = 60
