@@ -240,6 +240,22 @@ def test_opponent_tracked_apart_from_people() -> None:
     assert outputs[-1].target.track_id != outputs[-1].opponent.track_id
 
 
+@pytest.mark.parametrize("hits", (1, 2, 3))
+def test_opponent_is_reported_after_opponent_n_init_hits(hits: int) -> None:
+    """Robot tracks confirm after ``opponent_n_init`` hits (people still after ``n_init``)."""
+    rng = np.random.default_rng(3)
+    steps = 6
+    person = Walker(0, line((3.0, 0.0), (0.3, 0.0), steps), appearance(rng))
+    robot = Walker(50, line((1.0, 0.5), (0.4, 0.0), steps), appearance(rng), label="robot")
+    episode = render([person, robot], static_robot(steps), rng, target_id=0)
+    outputs = run_memory(KalmanMemory(opponent_n_init=hits), episode)
+    assert [o.opponent is not None for o in outputs] == [k + 1 >= hits for k in range(steps)]
+    memory = KalmanMemory(opponent_n_init=hits)
+    assert memory.people.cfg.n_init == 3 and memory.robots.cfg.n_init == hits
+    with pytest.raises(ValueError, match="opponent_n_init"):
+        KalmanMemoryConfig(opponent_n_init=0)
+
+
 def test_unseen_opponent_stops_and_is_dropped_while_the_target_coasts_on() -> None:
     """A robot that drives at 1 m/s and then stays undetected: its belief slows (``opponent_velocity_decay``)
     and disappears after ``opponent_max_age`` steps, while the hidden target keeps its lock for longer."""

@@ -114,6 +114,9 @@ class KalmanMemoryConfig:
     belief the safety filter still keeps clear of the robot's lidar returns."""
     opponent_velocity_decay: float = 0.8
     """``coast_velocity_decay`` of robot tracks: an agent that turns and brakes, not a walker."""
+    opponent_n_init: int = 3
+    """``n_init`` of robot tracks: consecutive hits before a robot is reported as the opponent belief (the
+    safety filter keeps clear of the opponent only once it is reported)."""
     merge_distance: float = 0.35
     """Detections of one label in different views closer than this (m) are fused (overlapping cameras)."""
     lock_settle: int = 5
@@ -149,7 +152,8 @@ class KalmanMemoryConfig:
         _unit(self, "appearance_weight", "ambiguity_penalty", "reacquire_threshold")
         _unit(self, "coast_velocity_decay", "opponent_velocity_decay", "grounding_rate", "confidence_rate",
               "coast_confidence_decay", open_low=True)
-        _integers(self, "gallery_size", "n_init", "max_age", "target_max_age", "opponent_max_age", "window")
+        _integers(self, "gallery_size", "n_init", "max_age", "target_max_age", "opponent_max_age", "window",
+                  "opponent_n_init")
         _integers(self, "ambiguity_hold", "lock_settle", minimum=0)
         _integers(self, "ambiguity_max_unseen", "rescue_max_unseen")
         for name in ("generic_appearance", "cascade", "reacquire_newcomers_only"):
@@ -160,9 +164,10 @@ class KalmanMemoryConfig:
 
     def for_robots(self) -> "KalmanMemoryConfig":
         """The config robot tracks run with: ``opponent_max_age`` for every robot track (the opponent's
-        too: it is not held like the locked target) and ``opponent_velocity_decay`` while coasting."""
+        too: it is not held like the locked target), ``opponent_velocity_decay`` while coasting and
+        ``opponent_n_init`` hits to confirm."""
         return replace(self, max_age=self.opponent_max_age, target_max_age=self.opponent_max_age,
-                       coast_velocity_decay=self.opponent_velocity_decay)
+                       coast_velocity_decay=self.opponent_velocity_decay, n_init=self.opponent_n_init)
 
 
 @dataclass(frozen=True)
