@@ -118,8 +118,10 @@ def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_st
 def sim_identity(args: argparse.Namespace) -> None:
     from comatrack.memory.evaluation import evaluate_memory, load_episodes, relabel, save_episodes
 
+    source = f"{args.sim}/{args.split}, detector {args.detector}"
     if args.cache and os.path.exists(args.cache):
         episodes = load_episodes(args.cache)[: args.episodes]
+        source = f"the recording {args.cache}"  # the flags need not match what it was recorded with
         print(f"loaded {len(episodes)} recorded episodes from {args.cache}")
     else:
         episodes = record_sim(args.sim, args.split, args.detector, args.episodes, args.max_steps)
@@ -130,7 +132,7 @@ def sim_identity(args: argparse.Namespace) -> None:
         episodes = [relabel(ep, args.radius) for ep in episodes]
     seen = np.mean([np.mean([any(d.extra.get("gt_id") == ep.target_id for d in dets) for dets in ep.detections])
                     for ep in episodes])
-    print(f"{args.sim}/{args.split}, detector {args.detector}, {len(episodes)} episodes "
+    print(f"{source}, {len(episodes)} episodes "
           f"(target detected on {seen:.1%} of steps, episode mean):")
     for name in ("kalman", "none"):
         summary, per = evaluate_memory(build("memory", name), episodes)
