@@ -356,3 +356,24 @@ def test_closed_loop_without_reset_keeps_clear_of_a_crossing_opponent() -> None:
         pose = pose + np.array([*(0.1 * rot @ velocity[:2]), 0.1 * velocity[2]])
         opp = opp + 0.1 * opp_vel
     assert certified >= 30
+
+
+def test_an_episode_after_reset_does_not_depend_on_the_episodes_before_it() -> None:
+    """OSQP keeps its last iterate and adapted rho between solves; ``reset`` starts a fresh solver, so an
+    episode's plans are bit-identical whatever the same filter solved before (bench workers run episodes
+    in whatever order they are handed them)."""
+    rng = np.random.default_rng(7)
+    episode = [conflict_instance(rng, n_points=6) for _ in range(25)]
+    before = [conflict_instance(rng, n_points=6) for _ in range(25)]
+
+    def run(mpc: MPCSafetyFilter) -> list[np.ndarray]:
+        mpc.reset()
+        return [mpc.certify(*call).velocities for call in episode]
+
+    fresh = run(MPCSafetyFilter(CFG))
+    used = MPCSafetyFilter(CFG)
+    for call in before:
+        used.certify(*call)
+    assert used.stats["qp"] > 0
+    for a, b in zip(fresh, run(used)):
+        np.testing.assert_array_equal(a, b)

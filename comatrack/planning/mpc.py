@@ -505,7 +505,6 @@ class MPCSafetyFilter:
         wu = np.tile(np.asarray(cfg.weight_velocity, float), H)
         wx = np.tile([cfg.weight_position, cfg.weight_position, cfg.weight_heading], H)
         self._p_diag = 2.0 * np.concatenate([wx, wu, np.full(H, cfg.slack_quadratic)])
-        P = sp.diags(self._p_diag, format="csc")
         self._qp_data = self._qp_data_function()
         n_one = 3 * H  # build order of the entries: dynamics identity, -A_k (k >= 1), -B_k, keep-out rows, ...
         self._slot_a = np.arange(n_one, n_one + 9 * (H - 1))
@@ -532,13 +531,21 @@ class MPCSafetyFilter:
         self._csc_template[self._entry_pos] = template
         self._check_qp_data(np.random.default_rng(0))
         self._constant_bounds()
-        lin = self._nominal()
-        q, A_data, lo, hi = self._parameters(lin)
         self._two_stage = cfg.eps_first > cfg.eps_abs
+        self._setup_solver()
+
+    def _setup_solver(self) -> None:
+        """A fresh OSQP solver on the nominal instance. OSQP keeps its last iterate (primal and dual) and its
+        adapted ``rho`` from solve to solve; set up anew at :meth:`reset`, an episode's answers do not depend
+        on the episodes solved before it in the same process."""
+        cfg = self.config
+        q, A_data, lo, hi = self._parameters(self._nominal())
         first_abs, first_rel = (cfg.eps_first, cfg.eps_first) if self._two_stage else (cfg.eps_abs, cfg.eps_rel)
+        pattern = self._A_pattern
         self._solver = osqp.OSQP()
         self._solver.setup(
-            P, q, sp.csc_matrix((A_data, pattern.indices, pattern.indptr), shape=pattern.shape), lo, hi,
+            sp.diags(self._p_diag, format="csc"), q,
+            sp.csc_matrix((A_data, pattern.indices, pattern.indptr), shape=pattern.shape), lo, hi,
             verbose=False, eps_abs=first_abs, eps_rel=first_rel, max_iter=cfg.max_iter,
             polishing=cfg.polish, polish_refine_iter=cfg.polish_refine_iter, warm_starting=True,
             check_termination=cfg.check_termination,
@@ -764,9 +771,10 @@ class MPCSafetyFilter:
 
     # ----------------------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget the previous certified plan (call at episode start)."""
+        """Forget the previous certified plan and the solver's state (call at episode start)."""
         self._previous = None
         self.last_info = {}
+        self._setup_solver()
 
     def certify(self, waypoints: np.ndarray, state: RobotState, obstacles: Obstacles) -> CertifiedPlan:
         """Certified velocity plan for a proposal (H, 3); never raises (fallback on any failure)."""
