@@ -75,13 +75,11 @@ def iter_frames(suite: str = "dt", split: str = "train", episodes: range | list[
                 expert.reset()
                 for step in range(steps + 1):
                     if step % every == 0:
-                        buffer.append(Frame(obs=dict(obs), people=_people(info), target=int(info["target_seg_id"]),
-                                            episode=int(index), step=step, phrasing=phrasing))
+                        views = [(obs, None)]  # (observation, pose of the robot whose cameras took it)
                         if opponent_views and OPPONENT in env.sim.robots:
-                            seen, _ = env.sim.observe(OPPONENT)
-                            buffer.append(Frame(obs=dict(seen), people=_people(info, env.sim.robots[OPPONENT].pose),
-                                                target=int(info["target_seg_id"]), episode=int(index), step=step,
-                                                phrasing=phrasing))
+                            views.append((env.sim.observe(OPPONENT)[0], env.sim.robots[OPPONENT].pose))
+                        buffer += [Frame(obs=dict(seen), people=_people(info, pose), target=int(info["target_seg_id"]),
+                                         episode=int(index), step=step, phrasing=phrasing) for seen, pose in views]
                     action = np.asarray(expert(obs, info), dtype=float)
                     action[2] = np.clip(action[2] + rng.normal(0.0, wander), -1.0, 1.0)
                     obs, _, terminated, truncated, info = env.step(action)
