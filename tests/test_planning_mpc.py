@@ -292,14 +292,51 @@ def test_vectorised_point_selection_matches_per_step_selection() -> None:
             assert np.array_equal(chosen[k][chosen[k] >= 0], expected)
 
 
-def test_numpy_qp_data_match_the_casadi_model(mpc: MPCSafetyFilter) -> None:
-    rng = np.random.default_rng(6)
-    for _ in range(10):
-        mpc._check_qp_data(rng)  # raises on any difference
+def finite_difference_jacobians(x: np.ndarray, u: np.ndarray, dt: float, eps: float = 1e-6):
+    """d step / dx and d step / du (3, 3) of the midpoint model by central differences."""
+    step = casadi_step(dt)
+    f = lambda x_, u_: np.asarray(step(x_, u_)).reshape(-1)
+    ja = np.column_stack([(f(x + eps * e, u) - f(x - eps * e, u)) / (2 * eps) for e in np.eye(3)])
+    jb = np.column_stack([(f(x, u + eps * e) - f(x, u - eps * e)) / (2 * eps) for e in np.eye(3)])
+    return f(x, u), ja, jb
+
+
+@pytest.mark.parametrize("seed", [6, 7])
+def test_qp_data_are_the_linearised_model_and_tangent_half_spaces(mpc: MPCSafetyFilter, seed: int) -> None:
+    """The QP's rows, checked without the filter's casadi Function: the dynamics rows are the first-order
+    expansion of the model at the linearisation point (finite differences), each active keep-out row the
+    tangent half-space of its disc at its anchor, and inactive rows unbounded."""
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(seed)
+    cfg, H = mpc.config, mpc.config.horizon
     waypoints, state, obstacles = conflict_instance(rng, 24)
-    lin = mpc.linearize(waypoints, state, obstacles)
-    for ours, theirs in zip(mpc._qp_data_numpy(lin), mpc._qp_data_casadi(lin)):
-        assert np.allclose(ours, theirs, rtol=1e-12, atol=1e-12)
+    lin = mpc.linearize(waypoints, state, obstacles, u_bar=rng.uniform(-1.0, 1.0, (H, 3)) * VMAX)
+    assert lin.active.sum() > H  # opponent rows and some obstacle rows
+    q, A_data, lo, hi = mpc._parameters(lin)
+    pattern = mpc._A_pattern
+    A = sp.csc_matrix((A_data, pattern.indices, pattern.indptr), shape=pattern.shape).toarray()
+    for k in range(H):
+        rows = slice(3 * k, 3 * k + 3)
+        x_start = lin.x_bar[k]
+        f, ja, jb = finite_difference_jacobians(x_start, lin.u_bar[k], cfg.dt)
+        assert np.allclose(A[rows, mpc._ix(k + 1, 0):mpc._ix(k + 1, 0) + 3], np.eye(3))
+        if k:
+            assert np.allclose(-A[rows, mpc._ix(k, 0):mpc._ix(k, 0) + 3], ja, atol=1e-8)
+        assert np.allclose(-A[rows, mpc._iu(k, 0):mpc._iu(k, 0) + 3], jb, atol=1e-8)
+        assert np.allclose(lo[rows], f - (ja @ x_start if k else 0.0) - jb @ lin.u_bar[k], atol=1e-8)
+        assert np.array_equal(lo[rows], hi[rows])
+    for j in range(mpc.n_rows):
+        row, k = mpc._ko_row0 + j, int(lin.row_step[j])
+        if not lin.active[j]:
+            assert lo[row] <= -1e29 and hi[row] >= 1e29
+            continue
+        offset = lin.anchors[j] - lin.centres[j]
+        normal = offset / np.linalg.norm(offset)
+        assert np.allclose(A[row, mpc._ix(k, 0):mpc._ix(k, 0) + 2], normal, atol=1e-12)
+        assert A[row, mpc._is(k)] == 1.0
+        # n . p >= r - |a - c| + n . a: the tangent of the disc of radius r, moved to the anchor's distance
+        assert lo[row] == pytest.approx(lin.radii[j] - np.linalg.norm(offset) + normal @ lin.anchors[j], abs=1e-12)
 
 
 def test_clear_proposal_skips_the_qp_with_the_same_answer() -> None:
@@ -377,3 +414,38 @@ def test_an_episode_after_reset_does_not_depend_on_the_episodes_before_it() -> N
     assert used.stats["qp"] > 0
     for a, b in zip(fresh, run(used)):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("eps_first", [1e-3, 2e-3])
+def test_a_loose_first_stage_keeps_only_kkt_points(eps_first: float) -> None:
+    """A first OSQP stage at a loose tolerance gives the one-stage answer: a polished point that is not a
+    KKT point to eps_abs (OSQP calls a polish successful when it merely improves on ADMM) goes on to
+    eps_abs. Instances from the policy-like benchmark's regime: opponent on the path, 24 lidar points."""
+    rng = np.random.default_rng(21)
+    one_stage, two_stage = MPCSafetyFilter(CFG, eps_first=CFG.eps_abs), MPCSafetyFilter(CFG, eps_first=eps_first)
+    compared = 0
+    for _ in range(400):  # OSQP's own acceptance of the polish gives 2 or 3 wrong answers among these
+        waypoints, state, obstacles = conflict_instance(rng, 24)
+        lin = one_stage.linearize(waypoints, state, obstacles)
+        a, b = one_stage.solve_qp(lin), two_stage.solve_qp(lin)
+        if a.status == b.status == "solved":
+            assert np.max(np.abs(a.u - b.u)) < 2e-5
+            compared += 1
+    assert compared > 100
+
+
+def test_vector_function_without_a_buffer_gives_the_same_values() -> None:
+    import casadi as ca
+
+    from comatrack.planning.mpc import _VectorFunction
+
+    x = ca.SX.sym("x", 3)
+    function = ca.Function("f", [x], [ca.densify(ca.vertcat(ca.sin(x[0]) * x[1], 0, x[2] ** 2))])
+    fast, plain = _VectorFunction(function), _VectorFunction(function)
+    plain._trigger = None  # as with a casadi that lacks Function.buffer
+    parts = (np.array([0.3, 2.0]), np.array([True]))
+    assert np.array_equal(fast(*parts), [np.sin(0.3) * 2.0, 0.0, 1.0])
+    assert np.array_equal(fast(*parts), plain(*parts))
+    first = fast(*parts)
+    fast(np.array([1.0, 1.0]), np.array([3.0]))
+    assert first[0] == np.sin(0.3) * 2.0  # a returned array is the caller's, not the reused buffer

@@ -38,10 +38,12 @@ The first linearisation point is the projected proposal, or, when that breaks a 
 certified plan shifted by one control step if it is still clear (``warm_linearization``). A reachable
 proposal whose whole path clears every radius by ``backoff`` is the QP's unique optimum and is returned
 without a solve (``skip_clear_qp``). Per call the QP's numbers (the Jacobians ``A_k, B_k``, offsets and
-keep-out rows) are computed in numpy on the fixed sparsity pattern; the casadi Function of the same
-symbols defines them and is checked against the numpy path when the filter is built. With none, the fallback chain runs: the previous certified plan shifted by one control
-step if it is still clear of the current obstacles and reachable from the current velocity, else a
-brake at the acceleration limits; both with ``success=False``. ``certify`` never raises.
+keep-out rows, on the fixed sparsity pattern) come from one casadi Function of those symbols, evaluated
+in place on numpy buffers. The QP is solved in two OSQP stages (``eps_first``, then ``eps_abs`` only when
+the first answer is not yet a KKT point to ``eps_abs``). With no certified iterate, the fallback chain
+runs: the previous certified plan shifted by one control step if it is still clear of the current
+obstacles and reachable from the current velocity, else a brake at the acceleration limits; both with
+``success=False``. ``certify`` never raises.
 """
 
 from __future__ import annotations
@@ -133,11 +135,14 @@ class MPCConfig:
     fails the answer can be 4e-3 from the exact one: measured on the policy's QPs)."""
     eps_rel: float = 1e-6
     """OSQP relative tolerance."""
-    eps_first: float = 1e-4
-    """Tolerance (absolute and relative) of a first, looser OSQP stage. Its answer is kept when polishing
-    succeeded (the exact solution of the identified active set) or its residuals already meet ``eps_abs``;
-    otherwise ADMM continues from it to ``eps_abs``/``eps_rel``. On the real policy's QPs this halves the
-    ADMM iterations at the same answer. ``eps_first <= eps_abs`` solves in one stage."""
+    eps_first: float = 1e-3
+    """Tolerance (absolute and relative) of a first, looser OSQP stage. Its answer (polished, when polishing
+    succeeded) is kept only when it is an optimum to ``eps_abs``: primal and dual residuals within
+    ``eps_abs`` and every multiplier of the right sign for the bound its row sits at (OSQP also reports a
+    polish as successful when it merely improves on ADMM's residuals, or when the identified active set
+    holds a row at the wrong bound); otherwise ADMM continues from it to ``eps_abs``/``eps_rel``. On the
+    stand-in's policy-like QPs the ADMM iterations are about 166 in one stage at 1e-6, 68 with a first stage
+    at 1e-4 and 42 at 1e-3, at the same answers. ``eps_first <= eps_abs`` solves in one stage."""
     max_iter: int = 4000
     """OSQP iteration cap."""
     check_termination: int = 10
@@ -228,13 +233,14 @@ class _OSQPCore:
     def warm_start(self, x: np.ndarray) -> None:
         (self.core or self.solver).warm_start(x, None)
 
-    def solve(self) -> tuple[np.ndarray, Any]:
-        """``(x, info)``; read ``info`` before the next solve (the compiled object's is live)."""
+    def solve(self) -> tuple[np.ndarray, np.ndarray, Any]:
+        """``(x, y, info)``: primal and dual solution; read ``info`` before the next solve (the compiled
+        object's is live)."""
         if self.core is None:
             result = self.solver.solve(raise_error=False)
-            return result.x, result.info
+            return result.x, result.y, result.info
         self.core.solve()
-        return self.core.solution.x, self.core.info
+        return self.core.solution.x, self.core.solution.y, self.core.info
 
 
 class _CallData:
@@ -245,6 +251,32 @@ class _CallData:
     def __init__(self, u_prop, x_prop, v0, centres, radii, active, points) -> None:
         self.u_prop, self.x_prop, self.v0 = u_prop, x_prop, v0
         self.centres, self.radii, self.active, self.points = centres, radii, active, points
+
+
+class _VectorFunction:
+    """Evaluate a casadi Function of one dense vector to one dense vector at low overhead.
+
+    With casadi's ``Function.buffer`` (casadi >= 3.6) the Function reads and writes two numpy arrays in
+    place (about 2 us for the QP data here, against about 30 us for a call through DM); otherwise a
+    plain call. ``__call__(*parts)`` concatenates the parts into the argument and returns a new array."""
+
+    def __init__(self, function: ca.Function) -> None:
+        self.function = function
+        self.arg = np.zeros(function.nnz_in(0))
+        self.res = np.zeros(function.nnz_out(0))
+        self._trigger = None
+        if hasattr(function, "buffer"):
+            buffer, self._trigger = function.buffer()
+            buffer.set_arg(0, memoryview(self.arg))
+            buffer.set_res(0, memoryview(self.res))
+            self._buffer = buffer  # keeps the buffer (and so the trigger's target) alive
+
+    def __call__(self, *parts: np.ndarray) -> np.ndarray:
+        np.concatenate(parts, out=self.arg, casting="unsafe")
+        if self._trigger is None:
+            return self.function(self.arg).full().reshape(-1)
+        self._trigger()
+        return self.res.copy()
 
 
 def keepout_function() -> ca.Function:
@@ -501,35 +533,13 @@ class MPCSafetyFilter:
         self._entry_pos = np.empty(len(rows), dtype=int)
         self._entry_pos[order] = np.arange(len(rows))
         self._A_pattern = pattern
+        self._A_rows = pattern.indices  # row and column of each CSC entry (for A x in _is_optimal)
+        self._A_cols = np.repeat(np.arange(self.n_var), np.diff(pattern.indptr))
         # cost: 0.5 z'Pz + q'z with P diagonal
         wu = np.tile(np.asarray(cfg.weight_velocity, float), H)
         wx = np.tile([cfg.weight_position, cfg.weight_position, cfg.weight_heading], H)
         self._p_diag = 2.0 * np.concatenate([wx, wu, np.full(H, cfg.slack_quadratic)])
-        self._qp_data = self._qp_data_function()
-        n_one = 3 * H  # build order of the entries: dynamics identity, -A_k (k >= 1), -B_k, keep-out rows, ...
-        self._slot_a = np.arange(n_one, n_one + 9 * (H - 1))
-        start_b = n_one + 9 * (H - 1)
-        self._slot_b = np.arange(start_b, start_b + 9 * H)
-        start_n = start_b + 9 * H
-        self._slot_n = (start_n + 3 * np.arange(R)[:, None] + np.arange(2)[None, :]).reshape(-1)
-        template = np.ones(len(self._entry_pos))
-        acc_start = start_n + 3 * R + 3 * H
-        acc = self._acc_values(H)
-        template[acc_start:acc_start + len(acc)] = acc
-        # CSC positions of the entries that vary per call (see _qp_data_numpy), constants in a CSC template
-        a = self._entry_pos[self._slot_a].reshape(H - 1, 3, 3)
-        b = self._entry_pos[self._slot_b].reshape(H, 3, 3)
-        nrm = self._entry_pos[self._slot_n].reshape(R, 2)
-        self._csc_varying = np.concatenate([a[:, 0, 2], a[:, 1, 2], b[:, 0, 0], b[:, 0, 1], b[:, 0, 2], b[:, 1, 0],
-                                            b[:, 1, 1], b[:, 1, 2], nrm[:, 0], nrm[:, 1]])
-        blocks_a = np.zeros((H - 1, 3, 3))
-        blocks_a[:, [0, 1, 2], [0, 1, 2]] = -1.0  # -A_k: minus the identity (the heading column varies)
-        blocks_b = np.zeros((H, 3, 3))
-        blocks_b[:, 2, 2] = -cfg.dt
-        template[self._slot_a], template[self._slot_b], template[self._slot_n] = blocks_a.reshape(-1), blocks_b.reshape(-1), 0.0
-        self._csc_template = np.empty_like(template)
-        self._csc_template[self._entry_pos] = template
-        self._check_qp_data(np.random.default_rng(0))
+        self._qp_data = _VectorFunction(self._qp_data_function())
         self._constant_bounds()
         self._two_stage = cfg.eps_first > cfg.eps_abs
         self._setup_solver()
@@ -600,17 +610,12 @@ class MPCSafetyFilter:
         csc = [None] * len(values)
         for entry, position in enumerate(self._entry_pos):
             csc[position] = values[entry]
-        self._n_a = len(csc)
-        return ca.Function("qp_data", [theta], [ca.vertcat(*csc, *offsets, *ko_rhs)])
+        return ca.Function("qp_data", [theta], [ca.densify(ca.vertcat(*csc, *offsets, *ko_rhs))])
 
     def _parameters(self, lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``q``, A's data (CSC order), ``l``, ``u`` of the QP for one linearisation.
-
-        The per-call numbers are computed in numpy (:meth:`_qp_data_numpy`); the casadi Function built
-        from the model's symbols (:meth:`_qp_data_function`) defines them and is checked against the
-        numpy path when the filter is built (:meth:`_check_qp_data`)."""
+        """``q``, A's data (CSC order), ``l``, ``u`` of the QP for one linearisation."""
         H = self.config.horizon
-        A_data, d, ko_rhs = self._qp_data_numpy(lin)
+        A_data, d, ko_rhs = self._qp_data_values(lin)
         lo, hi = self._lo.copy(), self._hi.copy()
         lo[:3 * H] = hi[:3 * H] = d
         lo[self._ko_row0:self._box_row0] = np.where(lin.active, ko_rhs, -OSQP_INFTY)
@@ -621,51 +626,14 @@ class MPCSafetyFilter:
         q[3 * H:6 * H] *= lin.u_prop.reshape(-1)
         return q, A_data, lo, hi
 
-    def _qp_data_casadi(self, lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """A's data (CSC order), dynamics offsets (3H) and keep-out rhs (R) from the casadi Function."""
-        H = self.config.horizon
-        theta = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), lin.anchors.reshape(-1),
-                                lin.centres.reshape(-1), lin.radii, lin.active.astype(float)])
-        out = self._qp_data(theta).full().reshape(-1)  # one output: A data, then d (3H), then keep-out rhs (R)
-        return out[:self._n_a], out[self._n_a:self._n_a + 3 * H], out[self._n_a + 3 * H:]
-
-    def _qp_data_numpy(self, lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The same numbers as :meth:`_qp_data_casadi`, vectorised. The Jacobians of the midpoint model
-        of :func:`casadi_step` written out, with ``h_k = th_k + dt wz_k / 2`` and the position increment
-        ``(fx, fy) = dt R(h_k) (vx, vy)``: ``A_k = I + [e_x, e_y] (-fy, fx)`` in the heading column,
-        ``B_k = [[dt c, -dt s, -dt fy / 2], [dt s, dt c, dt fx / 2], [0, 0, dt]]``, so the offset
-        ``f - A_k xb_k - B_k ub_k`` is ``(fy h_k, -fx h_k, 0)``; keep-out normals ``(a - c) / |a - c|``
-        (zero for inactive rows). Only the entries that vary are written into a constant template."""
-        dt = self.config.dt
-        xb, ub = lin.x_bar[:-1], lin.u_bar  # (H, 3): the state each interval starts from, its input
-        h = xb[:, 2] + (0.5 * dt) * ub[:, 2]
-        dc, ds = dt * np.cos(h), dt * np.sin(h)
-        fx, fy = dc * ub[:, 0] - ds * ub[:, 1], ds * ub[:, 0] + dc * ub[:, 1]
-        d = np.zeros((len(ub), 3))
-        d[:, 0], d[:, 1] = fy * h, -fx * h
-        rel = lin.anchors - lin.centres
-        g = np.hypot(rel[:, 0], rel[:, 1])
-        n = rel * (lin.active / np.maximum(g, 1e-300))[:, None]
-        rhs = np.where(lin.active, lin.radii - g + n[:, 0] * lin.anchors[:, 0] + n[:, 1] * lin.anchors[:, 1], 0.0)
-        out = self._csc_template.copy()
-        # the entries of -A_k (k >= 1) and -B_k that vary, then the normals, in the order of self._csc_varying
-        out[self._csc_varying] = np.concatenate([fy[1:], -fx[1:], -dc, ds, (0.5 * dt) * fy, -ds, -dc,
-                                                 (-0.5 * dt) * fx, n[:, 0], n[:, 1]])
-        return out, d.reshape(-1), rhs
-
-    def _check_qp_data(self, rng: np.random.Generator) -> None:
-        """The numpy QP data equal the casadi Function's on a random linearisation (raises otherwise)."""
-        cfg = self.config
-        H, R = cfg.horizon, self.n_rows
-        u_bar = rng.uniform(-1.0, 1.0, (H, 3)) * self._vmax
-        x_bar = np.vstack([np.zeros(3), rollout(u_bar, cfg.dt, wrap=False)])
-        centres = rng.uniform(-3.0, 3.0, (R, 2))
-        lin = Linearization(np.zeros((H, 3)), np.zeros((H, 3)), x_bar, u_bar, np.zeros(3), self._row_step,
-                            centres, rng.uniform(0.3, 1.0, R), rng.uniform(size=R) < 0.7,
-                            centres + rng.uniform(-2.0, 2.0, (R, 2)))
-        for ours, theirs in zip(self._qp_data_numpy(lin), self._qp_data_casadi(lin)):
-            if ours.shape != theirs.shape or not np.allclose(ours, theirs, rtol=1e-12, atol=1e-12):
-                raise RuntimeError("numpy QP data differ from the casadi model")  # a bug in this module
+    def _qp_data_values(self, lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A's data (CSC order), dynamics offsets (3H) and keep-out rhs (R): the casadi Function of the
+        model's symbols (:meth:`_qp_data_function`) evaluated at the linearisation."""
+        H, R = self.config.horizon, self.n_rows
+        out = self._qp_data(lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), lin.anchors.reshape(-1),
+                            lin.centres.reshape(-1), lin.radii, lin.active)
+        n_a = len(out) - 3 * H - R  # one output: A data, then d (3H), then keep-out rhs (R)
+        return out[:n_a], out[n_a:n_a + 3 * H], out[n_a + 3 * H:]
 
     def _constant_bounds(self) -> None:
         """Bounds and linear-cost factors that do not change between calls."""
@@ -715,7 +683,7 @@ class MPCSafetyFilter:
 
     def _linearize_at(self, call: _CallData, u_bar: np.ndarray | None) -> Linearization:
         cfg = self.config
-        H, M = cfg.horizon, cfg.n_obstacle_points
+        M = cfg.n_obstacle_points
         if u_bar is None:
             u_bar = project_velocities(call.u_prop, call.v0, cfg)
         x_bar = np.vstack([np.zeros(3), rollout(u_bar, cfg.dt, wrap=False)])
@@ -753,12 +721,12 @@ class MPCSafetyFilter:
         self._osqp.update(q, lo, hi, A_data)
         guess = np.concatenate([lin.x_bar[1:].reshape(-1), lin.u_bar.reshape(-1), np.zeros(H)])
         self._osqp.warm_start(guess)
-        x, info = self._osqp.solve()
+        x, y, info = self._osqp.solve()
         solve_time, iterations, rho_updates = info.solve_time + info.polish_time, info.iter, info.rho_updates
-        if self._two_stage and info.status in ("solved", "solved inaccurate") and info.status_polish != 1 \
-                and max(info.prim_res, info.dual_res) > cfg.eps_abs:
+        if self._two_stage and info.status in ("solved", "solved inaccurate") \
+                and not self._is_optimal(x, y, info, A_data, lo, hi):
             self._solver.update_settings(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel)
-            x, info = self._osqp.solve()
+            x, _, info = self._osqp.solve()
             self._solver.update_settings(eps_abs=cfg.eps_first, eps_rel=cfg.eps_first)
             solve_time, iterations = solve_time + info.solve_time + info.polish_time, iterations + info.iter
             rho_updates += info.rho_updates
@@ -768,6 +736,22 @@ class MPCSafetyFilter:
         return QPSolution(u=z[3 * H:6 * H].reshape(H, 3), x=z[:3 * H].reshape(H, 3), slack=z[6 * H:],
                           status=str(info.status), solve_time=float(solve_time), iterations=int(iterations),
                           rho_updates=int(rho_updates))
+
+    def _is_optimal(self, x: np.ndarray, y: np.ndarray, info: Any, A_data: np.ndarray, lo: np.ndarray,
+                    hi: np.ndarray) -> bool:
+        """Whether OSQP's answer ``(x, y)`` is a KKT point to ``eps_abs``: its primal and dual residuals
+        (of the polished point when polishing succeeded) are within it, and each multiplier has the sign of
+        the bound its row sits at (``y_i > 0`` only at ``hi_i``, ``y_i < 0`` only at ``lo_i``). An ADMM
+        iterate has the right signs by construction (its ``y`` is ``rho`` times the step its projection
+        onto the bounds removed); a polished point is checked."""
+        tol = self.config.eps_abs
+        if max(info.prim_res, info.dual_res) > tol:
+            return False
+        if info.status_polish != 1:
+            return True
+        ax = np.bincount(self._A_rows, weights=A_data * x[self._A_cols], minlength=self.n_con)
+        gap = np.where(y > 0.0, hi - ax, ax - lo)  # distance from the bound the multiplier's sign names
+        return np.count_nonzero((np.abs(y) > tol) & (gap > tol)) == 0  # (count_nonzero: the cheapest any())
 
     # ----------------------------------------------------------------------------------------------
     def reset(self) -> None:
