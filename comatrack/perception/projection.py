@@ -82,6 +82,14 @@ def box_bearings(camera: CameraInfo, box: np.ndarray) -> tuple[float, float]:
 class LidarRefiner:
     """Replaces an image-based floor point's range by the lidar's when a ray hits the object.
 
+    The returns inside the box's bearing and within ``window`` of the image estimate are split into
+    surfaces at range gaps wider than a body (``2 body_radius``); the body is the surface whose centre
+    (nearest return + ``body_radius``) lies nearest the image estimate, not simply the nearest surface: a
+    box's edge rays often pass beside the person and strike something nearer that the camera sees next to
+    it, not in front of it (AT val episode 7: a corner 1.3 m away pulled a person at 2.4 m to 1.5 m; on
+    20 AT / DT val episodes this halved the lidar-refined floor points off by more than 0.5 m, 1.3 % ->
+    0.7 % and 1.2 % -> 0.7 %).
+
     ``body_radius`` (m): distance from the struck surface to the body centre; ``window`` (m): how far the
     lidar range may differ from the image estimate (the larger of this and 3 sigma); ``range_sigma`` (m):
     radial standard deviation of the refined point.
@@ -109,8 +117,13 @@ class LidarRefiner:
         candidates = inside & (np.abs(ranges - expected) <= window)
         if not np.any(candidates):
             return floor_xy, floor_cov, False
-        near = float(np.min(ranges[candidates]))
-        surface = candidates & (ranges <= near + 2.0 * self.body_radius)
+        depth = 2.0 * self.body_radius
+        order = np.flatnonzero(candidates)
+        order = order[np.argsort(ranges[order])]
+        surfaces = np.split(order, np.flatnonzero(np.diff(ranges[order]) > depth) + 1)
+        body = min(surfaces, key=lambda rays: abs(float(ranges[rays[0]]) + self.body_radius - expected))
+        surface = np.zeros_like(candidates)
+        surface[body[ranges[body] <= ranges[body[0]] + depth]] = True
         angle = float(np.arctan2(np.mean(np.sin(angles[surface])), np.mean(np.cos(angles[surface]))))
         distance = float(np.mean(ranges[surface])) + self.body_radius
         direction = np.array([np.cos(angle), np.sin(angle)])
