@@ -84,21 +84,21 @@ def test_lidar_refiner_snaps_range_to_the_lidar_hit() -> None:
 
 
 def test_lidar_refiner_takes_the_surface_that_agrees_with_the_image() -> None:
-    """Of two surfaces inside the box's bearing, the refiner takes the one whose body centre lies nearest
-    the image estimate: not a nearer corner at the box's edge (beside the person, AT val episode 7), nor
-    a wall behind the person; alone, either surface is taken."""
+    """Of two surfaces inside the box's bearing, the refiner takes the person's: not a nearer corner at the
+    box's edge that a confident image estimate contradicts (beside the person, AT val episode 7), nor a
+    wall behind the person; alone, either surface is taken."""
     angles = np.linspace(-np.pi, np.pi, 120, endpoint=False)  # 3 degrees apart, as the env's lidar
     person = np.abs(angles) < 0.06
     edge = int(np.argmin(np.abs(angles + 0.105)))
     refiner = LidarRefiner(body_radius=0.2)
 
-    def refined_range(other: float | None, with_person: bool = True) -> float:
+    def refined_range(other: float | None, with_person: bool = True, guess: float = 2.5, var: float = 0.01) -> float:
         ranges = np.full(120, 8.0)
         if with_person:
             ranges[person] = 2.2  # the person's front surface: body centre 2.4 m
         if other is not None:
             ranges[edge] = other
-        xy, _, refined = refiner.refine(np.array([2.5, 0.0]), np.eye(2) * 0.01, (-0.04, 0.1), ranges, angles,
+        xy, _, refined = refiner.refine(np.array([guess, 0.0]), np.eye(2) * var, (-0.04, 0.1), ranges, angles,
                                         ranges < 7.9)
         assert refined
         return float(np.linalg.norm(xy))
@@ -107,6 +107,8 @@ def test_lidar_refiner_takes_the_surface_that_agrees_with_the_image() -> None:
     assert abs(refined_range(1.6) - 2.4) < 0.02  # a corner nearer than the person
     assert abs(refined_range(3.0) - 2.4) < 0.02  # a wall behind the person
     assert abs(refined_range(1.6, with_person=False) - 1.8) < 0.02
+    # a vague image estimate (sigma 1 m, as a robot's low box) nearer the wall keeps the nearest surface
+    assert abs(refined_range(2.9, guess=3.0, var=0.5) - 2.4) < 0.02
 
 
 def test_fusion_merges_one_person_seen_in_two_views_only() -> None:

@@ -83,12 +83,12 @@ class LidarRefiner:
     """Replaces an image-based floor point's range by the lidar's when a ray hits the object.
 
     The returns inside the box's bearing and within ``window`` of the image estimate are split into
-    surfaces at range gaps wider than a body (``2 body_radius``); the body is the surface whose centre
-    (nearest return + ``body_radius``) lies nearest the image estimate, not simply the nearest surface: a
-    box's edge rays often pass beside the person and strike something nearer that the camera sees next to
-    it, not in front of it (AT val episode 7: a corner 1.3 m away pulled a person at 2.4 m to 1.5 m; on
-    20 AT / DT val episodes this halved the lidar-refined floor points off by more than 0.5 m, 1.3 % ->
-    0.7 % and 1.2 % -> 0.7 %).
+    surfaces at range gaps wider than a body (``2 body_radius``). The body is the nearest surface, unless
+    its centre (nearest return + ``body_radius``) is more than 3 sigma of the image estimate from it while
+    another surface's centre is within 3 sigma: then the surface nearest the image estimate. A box's edge
+    rays often pass beside a person and strike something nearer that the camera sees next to it, not in
+    front of it (AT val episode 7: a corner 1.3 m away pulled a person at 2.4 m to 1.5 m); a vague image
+    estimate (a robot's low box) keeps the nearest surface, as a wall behind it would otherwise win.
 
     ``body_radius`` (m): distance from the struck surface to the body centre; ``window`` (m): how far the
     lidar range may differ from the image estimate (the larger of this and 3 sigma); ``range_sigma`` (m):
@@ -120,8 +120,11 @@ class LidarRefiner:
         depth = 2.0 * self.body_radius
         order = np.flatnonzero(candidates)
         order = order[np.argsort(ranges[order])]
-        surfaces = np.split(order, np.flatnonzero(np.diff(ranges[order]) > depth) + 1)
-        body = min(surfaces, key=lambda rays: abs(float(ranges[rays[0]]) + self.body_radius - expected))
+        surfaces = np.split(order, np.flatnonzero(np.diff(ranges[order]) > depth) + 1)  # nearest first
+        miss = [abs(float(ranges[rays[0]]) + self.body_radius - expected) for rays in surfaces]
+        body = surfaces[0]
+        if miss[0] > 3.0 * radial_sigma and min(miss) <= 3.0 * radial_sigma:
+            body = surfaces[int(np.argmin(miss))]  # the nearest surface contradicts a confident image estimate
         surface = np.zeros_like(candidates)
         surface[body[ranges[body] <= ranges[body[0]] + depth]] = True
         angle = float(np.arctan2(np.mean(np.sin(angles[surface])), np.mean(np.cos(angles[surface]))))
