@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from comatrack.contract import (
     MAX_ACCEL, MAX_SPEED, ROBOT_RADIUS, CertifiedPlan, Controller, Obstacles, OpponentBelief, RobotState, SafetyFilter,
@@ -306,8 +307,6 @@ def test_qp_data_are_the_linearised_model_and_tangent_half_spaces(mpc: MPCSafety
     """The QP's rows, checked without the filter's casadi Function: the dynamics rows are the first-order
     expansion of the model at the linearisation point (finite differences), each active keep-out row the
     tangent half-space of its disc at its anchor, and inactive rows unbounded."""
-    import scipy.sparse as sp
-
     rng = np.random.default_rng(seed)
     cfg, H = mpc.config, mpc.config.horizon
     waypoints, state, obstacles = conflict_instance(rng, 24)
