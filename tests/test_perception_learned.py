@@ -14,7 +14,7 @@ from comatrack.contract import Detector, Embedder, Grounder
 from comatrack.perception import CNNDetector, CNNEmbedder, OracleDetector, PerceptionInputError, TextGrounder
 from comatrack.perception.common import box_iou
 from comatrack.perception.learned import DEFAULT_CHECKPOINT
-from comatrack.perception.networks import TextEncoder, Vocabulary
+from comatrack.perception.networks import TextEncoder, Vocabulary, decode
 from comatrack.perception.synthetic import SyntheticScene, render
 
 pytestmark = pytest.mark.skipif(not DEFAULT_CHECKPOINT.exists(), reason="no trained perception checkpoint")
@@ -60,6 +60,26 @@ def test_cnn_detector_finds_the_target_in_front_and_nothing_in_an_empty_room(fra
     assert np.linalg.norm(person.floor_xy - first.people[first.target]["xy"]) < 0.5
     empty = render(SyntheticScene())
     assert CNNDetector().detect(empty) == []
+
+
+def test_decode_places_peaks_and_keeps_images_apart() -> None:
+    heat = torch.full((3, 2, 6, 8), -9.0)
+    size, offset = torch.zeros(3, 2, 6, 8), torch.zeros(3, 2, 6, 8)
+    heat[0, 0, 2, 3], offset[0, :, 2, 3], size[0, :, 2, 3] = 2.0, torch.tensor([0.25, -0.25]), torch.tensor([np.log(2.0), 0.0])
+    heat[2, 1, 4, 6] = 1.0  # a robot in the last image, nothing in the middle one
+    heat[2, 0, 4, 1] = 0.5
+    out = decode(heat, size, offset, threshold=0.3, stride=4)
+    assert [len(d) for d in out] == [1, 0, 2]
+    box, score, cls = out[0][0]
+    np.testing.assert_allclose(box, [(3.75 - 1.0) * 4, (2.25 - 0.5) * 4, (3.75 + 1.0) * 4, (2.25 + 0.5) * 4])
+    assert cls == 0 and score == pytest.approx(float(torch.sigmoid(torch.tensor(2.0))))
+    assert [d[2] for d in out[2]] == [1, 0]  # best first
+    rng = torch.Generator().manual_seed(0)
+    heat, size = torch.randn(4, 2, 24, 32, generator=rng), torch.randn(4, 2, 24, 32, generator=rng)
+    offset = torch.rand(4, 2, 24, 32, generator=rng) - 0.5
+    batched = decode(heat, size, offset, threshold=0.2)
+    alone = [decode(heat[b:b + 1], size[b:b + 1], offset[b:b + 1], threshold=0.2)[0] for b in range(4)]
+    assert [[(list(b), s, c) for b, s, c in d] for d in batched] == [[(list(b), s, c) for b, s, c in d] for d in alone]
 
 
 def test_cnn_detector_recall_and_precision_on_sim_frames(frames) -> None:
