@@ -82,6 +82,27 @@ def test_decode_places_peaks_and_keeps_images_apart() -> None:
     assert [[(list(b), s, c) for b, s, c in d] for d in batched] == [[(list(b), s, c) for b, s, c in d] for d in alone]
 
 
+def test_robot_detections_use_the_robot_body_radius() -> None:
+    data = pytest.importorskip("comatrack.learning.perception_data")
+    from comatrack.contract import Observation
+
+    frames = data.collect("duel-static", "val", [0], every=10, steps=20)  # the opponent is ahead
+    default, wide = CNNDetector(), CNNDetector(robot_body_radius=0.35)
+    moved = 0
+    for frame in frames:
+        obs = Observation.from_dict(frame.obs) if isinstance(frame.obs, dict) else frame.obs
+        a, b = default.detect(obs), wide.detect(obs)
+        assert [d.floor_xy.tolist() for d in a if d.label == "person"] == [d.floor_xy.tolist() for d in b if d.label == "person"]
+        for da, db in zip([d for d in a if d.label == "robot"], [d for d in b if d.label == "robot"]):
+            if da.extra["lidar"]:
+                # centre = struck surface + radius: 0.2 m farther, and the returns averaged span 2 radii
+                assert np.hypot(*db.floor_xy) - np.hypot(*da.floor_xy) >= 0.15
+                moved += 1
+    assert moved >= 1
+    with pytest.raises(ValueError, match="robot_body_radius"):
+        CNNDetector(robot_body_radius=-0.1)
+
+
 def test_cnn_detector_recall_and_precision_on_sim_frames(frames) -> None:
     tp = fp = fn = 0
     for frame in frames:

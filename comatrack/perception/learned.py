@@ -76,13 +76,16 @@ class CNNDetectorConfig:
     """``checkpoint``: path of the trained weights; ``threshold``: heatmap score to keep a peak (None: the
     checkpoint's, calibrated by the training run on held-out train-split frames for precision >= 0.9);
     ``fuse_distance`` (m): floor distance merging one body seen in two views; ``use_lidar``: refine range;
-    ``body_radius`` (m); ``pixel_sigma`` (px): box-edge noise; ``robot_height`` (m); ``robots``."""
+    ``body_radius`` (m): a person's surface-to-centre distance for the lidar refiner; ``robot_body_radius``
+    (m): a robot's (half the width of the robot dog's body, which the lidar mostly strikes from the side);
+    ``pixel_sigma`` (px): box-edge noise; ``robot_height`` (m); ``robots``."""
 
     checkpoint: str = str(DEFAULT_CHECKPOINT)
     threshold: float | None = None
     fuse_distance: float = 0.7
     use_lidar: bool = True
     body_radius: float = 0.2
+    robot_body_radius: float = 0.15
     pixel_sigma: float = 1.0
     robot_height: float = 0.4
     robots: bool = True
@@ -91,6 +94,7 @@ class CNNDetectorConfig:
         require(self.threshold is None or 0.0 < self.threshold < 1.0, "threshold", "must be in (0, 1) or None")
         require(self.fuse_distance > 0, "fuse_distance", "must be > 0")
         require(self.body_radius >= 0, "body_radius", "must be >= 0")
+        require(self.robot_body_radius >= 0, "robot_body_radius", "must be >= 0")
         require(self.pixel_sigma > 0, "pixel_sigma", "must be > 0")
         require(self.robot_height > 0, "robot_height", "must be > 0")
 
@@ -103,7 +107,8 @@ class CNNDetector:
         self.config = make_config(CNNDetectorConfig, config, overrides)
         self.models = load_models(self.config.checkpoint)
         self.threshold = self.models.threshold if self.config.threshold is None else self.config.threshold
-        self._refiner = LidarRefiner(body_radius=self.config.body_radius)
+        self._refiners = {"person": LidarRefiner(body_radius=self.config.body_radius),
+                          "robot": LidarRefiner(body_radius=self.config.robot_body_radius)}
 
     def detect(self, observation: Observation) -> list[Detection]:
         check_cameras(observation)
@@ -125,7 +130,7 @@ class CNNDetector:
                 if box[2] - box[0] < 1 or box[3] - box[1] < 1:
                     continue
                 height = NOMINAL_HEIGHT if label == "person" else c.robot_height
-                xy, cov, refined = locate(camera, box, lidar, self._refiner, c.pixel_sigma, height)
+                xy, cov, refined = locate(camera, box, lidar, self._refiners[label], c.pixel_sigma, height)
                 detections.append(Detection(view=view, box=box, score=score, label=label, floor_xy=xy,
                                             floor_cov=cov, extra={"lidar": refined}))
         return fuse_views(detections, c.fuse_distance)
