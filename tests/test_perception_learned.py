@@ -84,14 +84,11 @@ def test_decode_places_peaks_and_keeps_images_apart() -> None:
 
 def test_robot_detections_use_the_robot_body_radius() -> None:
     data = pytest.importorskip("comatrack.learning.perception_data")
-    from comatrack.contract import Observation
-
     frames = data.collect("duel-static", "val", [0], every=10, steps=20)  # the opponent is ahead
     default, wide = CNNDetector(), CNNDetector(robot_body_radius=0.35)
     moved = 0
     for frame in frames:
-        obs = Observation.from_dict(frame.obs) if isinstance(frame.obs, dict) else frame.obs
-        a, b = default.detect(obs), wide.detect(obs)
+        a, b = default.detect(frame.observation), wide.detect(frame.observation)
         assert [d.floor_xy.tolist() for d in a if d.label == "person"] == [d.floor_xy.tolist() for d in b if d.label == "person"]
         for da, db in zip([d for d in a if d.label == "robot"], [d for d in b if d.label == "robot"]):
             if da.extra["lidar"]:
