@@ -177,6 +177,22 @@ def test_detector_labels_robots(factory) -> None:
     assert robot.view == "rear" and np.linalg.norm(robot.floor_xy - [-2.0, 0.3]) < 0.35
 
 
+@pytest.mark.parametrize("factory", DETECTORS)
+def test_robot_detections_use_the_robot_body_radius(factory) -> None:
+    obs = render(_scene(SyntheticPerson(4.0, 1.5, "blue", "grey"), robots=(SyntheticRobot(-2.0, 0.3),)))
+    default, wide = factory().detect(obs), factory(robot_body_radius=0.35).detect(obs)
+
+    def floor_points(dets, label):
+        return [d.floor_xy.tolist() for d in dets if d.label == label]
+
+    assert floor_points(default, "person") == floor_points(wide, "person")
+    (near,), (far,) = floor_points(default, "robot"), floor_points(wide, "robot")
+    assert np.hypot(*far) - np.hypot(*near) >= 0.15  # 0.2 m farther (the refiner also averages a deeper span)
+    assert abs(np.arctan2(far[1], far[0]) - np.arctan2(near[1], near[0])) < 0.05  # along the same bearing
+    with pytest.raises(ValueError, match="robot_body_radius"):
+        factory(robot_body_radius=-0.1)
+
+
 @pytest.mark.parametrize("factory,floor", [(OracleDetector, 0.95), (ClassicalDetector, 0.7)])
 def test_detectors_recall_people_in_random_scenes(factory, floor: float) -> None:
     """Recall over random scenes; the classical detector misses people the lidar cannot see (behind others)."""

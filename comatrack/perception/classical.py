@@ -3,7 +3,7 @@
 1. The scan is split into clusters at range jumps; a cluster whose chord is at most ``max_width`` and which
    stands in front of at least one neighbour is a candidate body.
 2. Its centre (cluster mean pushed back by ``body_radius``) is projected as a person-sized cylinder into
-   every view that sees it.
+   every view that sees it; a robot's centre is pushed back by ``robot_body_radius`` instead.
 3. A person has skin in its head window; a robot (no skin) is a short blob that contrasts with what is
    above it. Anything else (a wall edge, furniture) is dropped.
 A body seen by two cameras yields one detection (the parts are fused by construction).
@@ -165,7 +165,8 @@ class _ViewCues:
 class ClassicalDetectorConfig:
     """``jump`` (m): range step that splits the scan; ``min_separation`` (m): how far a body stands in front
     of its background; ``max_width`` (m): widest cluster kept; ``body_radius`` (m): lidar surface to body
-    centre; ``box_radius`` (m): half-width of the drawn person box; ``person_height`` (m): height of the
+    centre of a person; ``robot_body_radius`` (m): of a robot (half the robot dog's width, the side the
+    lidar mostly strikes); ``box_radius`` (m): half-width of the drawn person box; ``person_height`` (m): height of the
     drawn person box; ``skin_threshold``: head-window skin fraction above the background's that makes a
     person; ``skin_tolerance``: chromaticity distance to a skin tone; ``robot_height`` (m) and ``robot_contrast`` (Lab units): the
     robot test; ``robots``: report robots; ``max_range`` (m) of lidar candidates; ``image_candidates``: also
@@ -178,6 +179,7 @@ class ClassicalDetectorConfig:
     min_separation: float = 0.3
     max_width: float = 0.8
     body_radius: float = 0.18
+    robot_body_radius: float = 0.15
     box_radius: float = 0.21
     person_height: float = 1.62
     skin_threshold: float = 0.06
@@ -193,7 +195,7 @@ class ClassicalDetectorConfig:
 
     def __post_init__(self) -> None:
         require(self.max_head_px >= 2, "max_head_px", "must be >= 2")
-        for name in ("jump", "min_separation", "max_width", "body_radius", "box_radius", "person_height",
+        for name in ("jump", "min_separation", "max_width", "body_radius", "robot_body_radius", "box_radius", "person_height",
                      "robot_height", "max_range", "skin_tolerance", "head_height", "unverified_range"):
             require(getattr(self, name) > 0, name, "must be > 0")
         require(0.0 < self.skin_threshold <= 1.0, "skin_threshold", "must be in (0, 1]")
@@ -225,11 +227,12 @@ class ClassicalDetector:
                 for view in VIEWS}
         detections: list[Detection] = []
         for cand, cluster in enumerate(candidates):
-            centre = cluster.points.mean(axis=0)
-            distance = float(np.linalg.norm(centre))
-            centre = centre * (distance + c.body_radius) / max(distance, 1e-6)
+            surface = cluster.points.mean(axis=0)
+            distance = max(float(np.linalg.norm(surface)), 1e-6)
+            centre = surface * (distance + c.body_radius) / distance
             for view, box, score, label, cue in self._verify(cues, centre):
-                detections.append(Detection(view=view, box=box, score=score, label=label, floor_xy=centre.copy(),
+                xy = centre if label == "person" else surface * (distance + c.robot_body_radius) / distance
+                detections.append(Detection(view=view, box=box, score=score, label=label, floor_xy=xy.copy(),
                                             floor_cov=np.eye(2) * 0.01, extra={"candidate": cand, "cue": cue}))
         fused = _fuse_candidates(detections)
         if c.image_candidates:

@@ -50,8 +50,9 @@ def mask_boxes(segmentation: np.ndarray, min_pixels: int = 1) -> list[tuple[int,
 @dataclass(frozen=True)
 class OracleDetectorConfig:
     """``min_pixels``: smallest mask kept; ``min_height`` (px): shortest box kept; ``fuse``: merge one
-    body seen in several views; ``use_lidar``: refine range with the lidar; ``body_radius`` (m): surface
-    to centre; ``pixel_sigma`` (px): box-edge noise for the floor covariance; ``robots``: report robots; ``robot_height`` (m):
+    body seen in several views; ``use_lidar``: refine range with the lidar; ``body_radius`` (m): a
+    person's surface-to-centre distance for the lidar refiner; ``robot_body_radius`` (m): a robot's (half
+    the width of the robot dog's body, which the lidar mostly strikes from the side); ``pixel_sigma`` (px): box-edge noise for the floor covariance; ``robots``: report robots; ``robot_height`` (m):
     used to place a robot whose bottom is not visible."""
 
     min_pixels: int = 4
@@ -59,6 +60,7 @@ class OracleDetectorConfig:
     fuse: bool = True
     use_lidar: bool = True
     body_radius: float = 0.2
+    robot_body_radius: float = 0.15
     pixel_sigma: float = 1.0
     robots: bool = True
     robot_height: float = 0.4
@@ -68,6 +70,7 @@ class OracleDetectorConfig:
         require(self.min_pixels >= 1, "min_pixels", "must be >= 1")
         require(self.min_height >= 0, "min_height", "must be >= 0")
         require(self.body_radius >= 0, "body_radius", "must be >= 0")
+        require(self.robot_body_radius >= 0, "robot_body_radius", "must be >= 0")
         require(self.pixel_sigma > 0, "pixel_sigma", "must be > 0")
 
 
@@ -77,7 +80,8 @@ class OracleDetector:
 
     def __init__(self, config: OracleDetectorConfig | None = None, **overrides: Any) -> None:
         self.config = make_config(OracleDetectorConfig, config, overrides)
-        self._refiner = LidarRefiner(body_radius=self.config.body_radius)
+        self._refiners = {"person": LidarRefiner(body_radius=self.config.body_radius),
+                          "robot": LidarRefiner(body_radius=self.config.robot_body_radius)}
 
     def detect(self, observation: Observation) -> list[Detection]:
         """Per-view boxes of every person/robot id in the mask, fused across views by id."""
@@ -101,7 +105,7 @@ class OracleDetector:
                 if box[3] - box[1] < self.config.min_height:
                     continue
                 height = NOMINAL_HEIGHT if label == "person" else self.config.robot_height
-                xy, cov, refined = locate(camera, box, lidar, self._refiner, self.config.pixel_sigma, height,
+                xy, cov, refined = locate(camera, box, lidar, self._refiners[label], self.config.pixel_sigma, height,
                                           bottom_visible=not _bottom_occluded(seg, box, seg_id))
                 detections.append(Detection(view=view, box=box, score=1.0, label=label, floor_xy=xy, floor_cov=cov,
                                             extra={"seg_id": seg_id, "pixels": pixels, "lidar": refined}))
