@@ -88,6 +88,21 @@ def two_mode_data(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndar
     return np.column_stack([reach, rng.normal(size=n)]), waypoints
 
 
+@pytest.mark.parametrize("batch,n_steps", [(1, 10), (5, 3)])
+def test_integrate_matches_euler_sample_bit_for_bit(batch: int, n_steps: int) -> None:
+    """The sampler's cached-feature integrator is the generic Euler loop over the same net, not an
+    approximation of it (so a latency change cannot move a closed-loop result)."""
+    model = small_model(cond_dim=6)
+    for seed in range(3):
+        g = torch.Generator().manual_seed(seed)
+        x0, cond = torch.randn(batch, 15, generator=g), torch.randn(batch, 6, generator=g)
+        assert torch.equal(model.net.integrate(x0, cond, n_steps), euler_sample(model, x0, cond, n_steps))
+    shipped = FlowProposer().model  # the shipped architecture (hidden 256, depth 3)
+    cond = torch.randn(batch, shipped.config.cond_dim, generator=torch.Generator().manual_seed(9))
+    x0 = torch.zeros(batch, 3 * shipped.config.horizon)
+    assert torch.equal(shipped.net.integrate(x0, cond, n_steps), euler_sample(shipped, x0, cond, n_steps))
+
+
 def test_samples_cover_both_modes_where_a_regression_averages() -> None:
     rng = np.random.default_rng(0)
     cond, way = two_mode_data(rng, 2000)

@@ -19,7 +19,7 @@ from torch import nn
 from comatrack.contract import N_WAYPOINTS
 from comatrack.planning import _checks
 from comatrack.planning.condition import ConditionConfig
-from comatrack.planning.flow_matching import chain_log_prob, euler_sample, stochastic_sample
+from comatrack.planning.flow_matching import chain_log_prob, stochastic_sample, time_grid
 
 CHECKPOINT_FORMAT = "comatrack.flow_waypoints/1"
 
@@ -74,6 +74,19 @@ class VelocityNet(nn.Module):
         features = torch.cat([x, time_embedding(t, self.config.time_features), self.cond_net(cond)], dim=1)
         return self.body(features)
 
+    @torch.no_grad()
+    def integrate(self, x0: torch.Tensor, cond: torch.Tensor, n_steps: int) -> torch.Tensor:
+        """``euler_sample(self, x0, cond, n_steps)`` (B, d), the same values, with the time and condition
+        features of every step computed once instead of once per step (inference latency)."""
+        grid = time_grid(n_steps, x0.device)
+        times = time_embedding(grid, self.config.time_features)  # (K, time_features)
+        conditions = self.cond_net(cond)
+        h = 1.0 / n_steps
+        x = x0
+        for k in range(n_steps):
+            x = x + h * self.body(torch.cat([x, times[k].expand(x.shape[0], -1), conditions], dim=1))
+        return x
+
 
 class FlowWaypointModel(nn.Module):
     """Velocity network plus the normaliser (buffers ``x_mean``, ``x_std`` (d,), ``c_mean``, ``c_std`` (D,))."""
@@ -127,7 +140,7 @@ class FlowWaypointModel(nn.Module):
         """Euler samples (B, n_samples, H, 3) for raw conditions (B, D); ``temperature`` scales the initial
         noise (1: the trained distribution, 0: the deterministic flow of the noise mean)."""
         cond = self.normalize_condition(conditions).repeat_interleave(n_samples, dim=0)
-        x1 = euler_sample(self, temperature * self.noise(cond.shape[0], generator), cond, n_steps)
+        x1 = self.net.integrate(temperature * self.noise(cond.shape[0], generator), cond, n_steps)
         return self.to_waypoints(x1).reshape(conditions.shape[0], n_samples, self.config.horizon, 3)
 
     def sample_stochastic(self, conditions: torch.Tensor, n_steps: int, noise_std: float | torch.Tensor,
