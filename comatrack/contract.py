@@ -228,11 +228,12 @@ class RobotState:
 
 @dataclass(frozen=True)
 class Obstacles:
-    """What the safety filter must keep clear of: the opponent belief and obstacle points (M, 2),
-    both in the robot frame (m)."""
+    """What the safety filter must keep clear of: the opponent belief, obstacle points (M, 2) and the
+    target belief (kept at a following distance, not merely clear of contact), in the robot frame (m)."""
 
     opponent: OpponentBelief | None
     points: np.ndarray
+    target: TargetBelief | None = None
 
 
 @dataclass(frozen=True)

@@ -245,7 +245,8 @@ class TrackingPolicy:
         inputs = ProposerInput(memory.window, memory.opponent, obs.lidar, obs.lidar_angles, obs.lidar_max_range,
                                features)
         proposed = np.asarray(timed("proposer", self.proposer.propose, inputs), dtype=float)
-        obstacles = Obstacles(memory.opponent, self._obstacle_points(obs))
+        target = memory.target if memory.target is not None and memory.target.visible else None
+        obstacles = Obstacles(memory.opponent, self._obstacle_points(obs), target)
         certified = timed("safety", self.safety.certify, proposed, RobotState(self._velocity), obstacles)
         return detections, grounding, memory, proposed, certified
 

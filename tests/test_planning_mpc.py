@@ -11,6 +11,7 @@ import scipy.sparse as sp
 
 from comatrack.contract import (
     MAX_ACCEL, MAX_SPEED, ROBOT_RADIUS, CertifiedPlan, Controller, Obstacles, OpponentBelief, RobotState, SafetyFilter,
+    TargetBelief,
 )
 from comatrack.planning.kinematics import (
     brake_velocities, casadi_step, lidar_points, rollout, shift_velocities, waypoints_to_velocities,
@@ -177,6 +178,27 @@ def test_keeps_clear_of_lidar_points(mpc: MPCSafetyFilter) -> None:
     assert plan.waypoints[-1, 0] <= 1.5 - ROBOT_RADIUS - CFG.margin + CFG.clearance_tolerance
 
 
+@pytest.mark.parametrize("start,speed", [(2.0, 1.5), (0.8, 0.5)])
+def test_keeps_the_following_distance_to_the_target(mpc: MPCSafetyFilter, start: float, speed: float) -> None:
+    """A proposal that drives into a standing target: the certified plan stops ``target_distance`` short
+    of it (or, already nearer, comes no closer), where without the target only the contact radius of its
+    lidar returns would stop it."""
+    target = TargetBelief(np.array([start, 0.0]), np.zeros(2), np.eye(4) * 0.01, True, 0, 0.9)
+    body = target.position + 0.2 * np.column_stack([np.cos(np.linspace(2, 4.3, 9)), np.sin(np.linspace(2, 4.3, 9))])
+    proposal = rollout(np.tile([speed, 0.0, 0.0], (5, 1)))
+    state = RobotState(np.array([speed, 0.0, 0.0]))
+    mpc.reset()
+    plan = mpc.certify(proposal, state, Obstacles(None, body, target))
+    assert plan.success and plan.source == "qp"
+    limit = min(CFG.target_distance, start)
+    assert np.all(np.linalg.norm(plan.waypoints[:, :2] - target.position, axis=1) >= limit - CFG.clearance_tolerance)
+    mpc.reset()
+    unaware = mpc.certify(proposal, state, Obstacles(None, body))
+    assert np.min(np.linalg.norm(unaware.waypoints[:, :2] - target.position, axis=1)) < limit - 0.1
+    off = MPCSafetyFilter(MPCConfig(target_distance=0.0)).certify(proposal, state, Obstacles(None, body, target))
+    np.testing.assert_allclose(off.velocities, unaware.velocities, atol=1e-6)
+
+
 def test_safe_plan_is_returned_unchanged(mpc: MPCSafetyFilter) -> None:
     rng = np.random.default_rng(5)
     for _ in range(20):
@@ -240,7 +262,7 @@ def test_previous_plan_rejected_when_no_longer_clear(mpc: MPCSafetyFilter) -> No
     assert plan.source == "brake" and not plan.success
 
 
-@pytest.mark.parametrize("case", ["nan_state", "bad_shape", "nan_opponent", "nan_points", "none_points"])
+@pytest.mark.parametrize("case", ["nan_state", "bad_shape", "nan_opponent", "nan_target", "nan_points", "none_points"])
 def test_never_raises_on_bad_input(mpc: MPCSafetyFilter, case: str) -> None:
     proposal = rollout(np.tile([1.0, 0.0, 0.0], (5, 1)))
     state = RobotState(np.array([1.0, 0.0, 0.0]))
@@ -251,6 +273,9 @@ def test_never_raises_on_bad_input(mpc: MPCSafetyFilter, case: str) -> None:
         proposal = np.zeros((3, 2))
     elif case == "nan_opponent":
         obstacles = Obstacles(OpponentBelief(np.array([np.nan, 1.0]), np.zeros(2), np.eye(4), True, 0), np.zeros((0, 2)))
+    elif case == "nan_target":
+        target = TargetBelief(np.array([2.0, 0.0]), np.array([np.nan, 0.0]), np.eye(4), True, 0, 0.9)
+        obstacles = Obstacles(None, np.zeros((0, 2)), target)
     elif case == "nan_points":
         obstacles = Obstacles(None, np.array([[np.nan, 1.0], [5.0, 5.0]]))
     else:
@@ -266,7 +291,8 @@ def test_never_raises_on_bad_input(mpc: MPCSafetyFilter, case: str) -> None:
 
 @pytest.mark.parametrize("field,value", [("horizon", 0), ("dt", -0.1), ("margin", -1.0), ("max_speed", (1.0, 1.0)),
                                          ("replan_dt", 0.5), ("slack_quadratic", 0.0), ("weight_velocity", (1, 0, 1)),
-                                         ("polish_refine_iter", 1.5), ("polish_refine_iter", -1)])
+                                         ("polish_refine_iter", 1.5), ("polish_refine_iter", -1),
+                                         ("target_distance", -0.5)])
 def test_config_rejects_invalid_parameters(field: str, value) -> None:
     with pytest.raises(ValueError, match=field):
         MPCConfig(**{field: value})

@@ -35,6 +35,27 @@ def test_preset_runs_an_episode(name, stt_episode):
     env.close()
 
 
+def test_the_safety_filter_is_given_the_visible_target(stt_episode):
+    env = TrackEnv(suite="stt", split="val", episodes=[stt_episode], max_steps=10)
+    policy = TrackingPolicy("classical")
+    passed = []
+    certify = policy.safety.certify
+
+    def spy(waypoints, state, obstacles):
+        passed.append(obstacles.target)
+        return certify(waypoints, state, obstacles)
+
+    policy.safety.certify = spy
+    obs, _ = env.reset(seed=0)
+    policy.reset()
+    for _ in range(10):
+        obs, *_ = env.step(policy.act(obs))
+        belief = policy.last_debug.memory.target
+        assert passed[-1] is (belief if belief is not None and belief.visible else None)
+    assert any(target is not None for target in passed), "the target stands in front of the robot"
+    env.close()
+
+
 def test_swapping_a_stage_by_config_changes_the_stage():
     base = TrackingPolicy("classical")
     swapped = TrackingPolicy(preset("classical").with_overrides(["safety=none", "proposer.follow_distance=1.5"]))

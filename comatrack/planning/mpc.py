@@ -18,7 +18,8 @@ iterate). ``f`` is :func:`~comatrack.planning.kinematics.casadi_step`; ``A_k, B_
 normals ``n_j = dg_j/dp`` (``g_j = |p - c_j|`` at the anchor ``a_j``) come from casadi Jacobians of
 the same symbols. Keep-out rows, per step ``k``:
 the opponent's predicted centre ``c + v t_k`` with radius ``r_opp + ROBOT_RADIUS + margin`` inflated by
-``covariance_scale`` times the standard deviation of the predicted position (largest eigenvalue), and
+``covariance_scale`` times the standard deviation of the predicted position (largest eigenvalue), the
+target's predicted centre with radius ``target_distance`` (or the current distance, if nearer), and
 the ``n_obstacle_points`` lidar points nearest the reference pose (at least ``point_separation`` apart)
 with radius ``ROBOT_RADIUS + margin``.
 Each disc is linearised at the point of the reference path's last chord nearest to it (so a clear
@@ -60,7 +61,7 @@ import scipy.sparse as sp
 
 from comatrack.contract import (
     CONTROL_DT, MAX_ACCEL, MAX_SPEED, N_WAYPOINTS, ROBOT_RADIUS, WAYPOINT_DT, CertifiedPlan, Obstacles,
-    OpponentBelief, RobotState,
+    OpponentBelief, RobotState, TargetBelief,
 )
 from comatrack.planning import _checks
 from comatrack.planning.kinematics import (
@@ -71,6 +72,8 @@ from comatrack.registry import make_config, register
 
 OSQP_INFTY = 1e30
 """OSQP's infinity: bounds at or beyond it are no bounds."""
+MOVING_DISCS = 2
+"""Keep-out rows per step for predicted discs: the opponent's, then the target's (inactive when absent)."""
 
 
 @dataclass(frozen=True)
@@ -95,6 +98,11 @@ class MPCConfig:
     """Opponent radius inflation per standard deviation of its predicted position (m/m)."""
     max_inflation: float = 0.5
     """Cap on that inflation (m)."""
+    target_distance: float = 1.0
+    """Closest the robot's centre may come to the target's predicted centre (m; 0: off), when the
+    obstacles carry a target belief. EVT-Bench scores an episode whose target stops within 1 m as a
+    failure (and one within 0.5 m as a collision); lidar points alone let the robot close to 0.55 m.
+    When the robot is already nearer, the current distance is the limit (it may not come closer)."""
     n_obstacle_points: int = 4
     """Lidar points constrained per step (the nearest to the reference pose)."""
     obstacle_range: float = 3.0
@@ -160,7 +168,7 @@ class MPCConfig:
         for name in ("dt", "robot_radius", "obstacle_range", "slack_linear", "slack_quadratic", "eps_abs", "sqp_tolerance",
                      "weight_position", "weight_heading", "eps_first"):
             _checks.positive(name, getattr(self, name))
-        for name in ("replan_dt", "margin", "backoff", "point_separation", "sqp_cost_tolerance", "covariance_scale", "max_inflation", "max_slack",
+        for name in ("replan_dt", "margin", "backoff", "target_distance", "point_separation", "sqp_cost_tolerance", "covariance_scale", "max_inflation", "max_slack",
                      "clearance_tolerance", "eps_rel"):
             _checks.non_negative(name, getattr(self, name))
         if self.replan_dt > self.dt:
@@ -176,7 +184,8 @@ class Linearization:
 
     ``u_prop`` (H, 3) proposed velocities, ``x_prop`` (H, 3) proposed poses (heading unwrapped);
     ``x_bar`` (H+1, 3) / ``u_bar`` (H, 3) the linearisation point (``x_bar[0] = 0``); ``v0`` (3,) the
-    current velocity (clipped to the bounds). Keep-out rows ``j`` (R = H * (1 + n_obstacle_points)):
+    current velocity (clipped to the bounds). Keep-out rows ``j`` (R = H * (2 + n_obstacle_points): per
+    step the opponent, the target, then the points):
     ``row_step`` (R,) the step ``k`` in 1..H they constrain, ``centres`` (R, 2) m, ``radii`` (R,) m
     (including ``backoff``), ``active`` (R,) bool (inactive rows are unconstrained), ``anchors`` (R, 2) the
     point where each row's distance is linearised (see :func:`tunnel_aware_anchors`).
@@ -310,11 +319,20 @@ def predicted_opponent(opponent: OpponentBelief, times: np.ndarray, config: MPCC
     return centres, inflation + float(opponent.radius) + config.robot_radius + config.margin
 
 
+def predicted_target(target: TargetBelief, times: np.ndarray, config: MPCConfig) -> tuple[np.ndarray, float]:
+    """Constant-velocity prediction of the target: centres (K, 2) at ``times`` (K,) s and the keep-out
+    radius (m), ``target_distance`` or, when the target is nearer now, its current distance."""
+    t = np.asarray(times, dtype=float).reshape(-1)
+    position = np.asarray(target.position, float).reshape(2)
+    centres = position[None, :] + t[:, None] * np.asarray(target.velocity, float).reshape(2)[None, :]
+    return centres, min(config.target_distance, float(np.linalg.norm(position)))
+
+
 def keepout_targets(obstacles: Obstacles, config: MPCConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every keep-out disc the plan must respect, for the clearance check.
 
-    Returns ``steps`` (K,) in 1..H, ``centres`` (K, 2) m, ``radii`` (K,) m: the opponent's predicted discs
-    and each obstacle point within ``obstacle_range`` of the origin plus the distance the plan can travel.
+    Returns ``steps`` (K,) in 1..H, ``centres`` (K, 2) m, ``radii`` (K,) m: the opponent's and the
+    target's predicted discs and each obstacle point within ``obstacle_range`` of the origin plus the distance the plan can travel.
     """
     H = config.horizon
     steps_all = np.arange(1, H + 1)
@@ -324,6 +342,11 @@ def keepout_targets(obstacles: Obstacles, config: MPCConfig) -> tuple[np.ndarray
         steps.append(steps_all)
         centres.append(c)
         radii.append(r)
+    if obstacles.target is not None and config.target_distance > 0:
+        c, r = predicted_target(obstacles.target, steps_all * config.dt, config)
+        steps.append(steps_all)
+        centres.append(c)
+        radii.append(np.full(H, r))
     points = _finite_points(obstacles.points)
     reach = config.obstacle_range + H * config.dt * max(config.max_speed[:2])
     points = points[np.linalg.norm(points, axis=1) <= reach]
@@ -460,10 +483,13 @@ class MPCSafetyFilter:
         self.config = make_config(MPCConfig, config, overrides)
         cfg = self.config
         H, M = cfg.horizon, cfg.n_obstacle_points
-        self.n_rows = H * (1 + M)
-        self._row_step = np.repeat(np.arange(1, H + 1), 1 + M)
+        per_step = MOVING_DISCS + M
+        self.n_rows = H * per_step
+        self._row_step = np.repeat(np.arange(1, H + 1), per_step)
         self._row_step.setflags(write=False)
-        self._point_rows = (np.arange(H) * (1 + M))[:, None] + 1 + np.arange(M)[None, :]  # (H, M) keep-out rows
+        self._opponent_rows = np.arange(H) * per_step
+        self._target_rows = self._opponent_rows + 1
+        self._point_rows = self._opponent_rows[:, None] + MOVING_DISCS + np.arange(M)[None, :]  # (H, M)
         self._vmax = np.asarray(cfg.max_speed, float)
         self._build_qp()
         self._previous: CertifiedPlan | None = None
@@ -666,7 +692,7 @@ class MPCSafetyFilter:
         """What every SQP iterate of one call shares: the proposal, the current velocity, the opponent
         rows and the usable obstacle points."""
         cfg = self.config
-        H, M = cfg.horizon, cfg.n_obstacle_points
+        H = cfg.horizon
         w = np.asarray(waypoints, dtype=float).reshape(H, 3)
         v0 = np.clip(np.asarray(state.velocity, dtype=float).reshape(3), -self._vmax, self._vmax)
         u_prop = waypoints_to_velocities(w, cfg.dt)
@@ -675,10 +701,15 @@ class MPCSafetyFilter:
         centres = np.zeros((R, 2))
         radii = np.zeros(R)
         active = np.zeros(R, dtype=bool)
+        times = np.arange(1, H + 1) * cfg.dt
         if obstacles.opponent is not None:
-            base = np.arange(H) * (1 + M)
-            c, r = predicted_opponent(obstacles.opponent, np.arange(1, H + 1) * cfg.dt, cfg)
-            centres[base], radii[base], active[base] = c, r + cfg.backoff, True
+            rows = self._opponent_rows
+            c, r = predicted_opponent(obstacles.opponent, times, cfg)
+            centres[rows], radii[rows], active[rows] = c, r + cfg.backoff, True
+        if obstacles.target is not None and cfg.target_distance > 0:
+            rows = self._target_rows
+            c, r = predicted_target(obstacles.target, times, cfg)
+            centres[rows], radii[rows], active[rows] = c, r + cfg.backoff, True
         return _CallData(u_prop, x_prop, v0, centres, radii, active, _finite_points(obstacles.points))
 
     def _linearize_at(self, call: _CallData, u_bar: np.ndarray | None) -> Linearization:
@@ -788,6 +819,9 @@ class MPCSafetyFilter:
         if opp is not None and not (np.all(np.isfinite(opp.position)) and np.all(np.isfinite(opp.velocity))
                                     and np.all(np.isfinite(opp.covariance))):
             return None, {"reason": "opponent belief is not finite", "iterations": 0}
+        target = obstacles.target
+        if target is not None and not (np.all(np.isfinite(target.position)) and np.all(np.isfinite(target.velocity))):
+            return None, {"reason": "target belief is not finite", "iterations": 0}
         steps, centres, radii = keepout_targets(obstacles, cfg)
         call = self._call_data(w, state, obstacles)
         info: dict = {"iterations": 0, "solve_time": 0.0}

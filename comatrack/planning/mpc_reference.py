@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 
 from comatrack.planning.kinematics import casadi_step
-from comatrack.planning.mpc import Linearization, MPCConfig
+from comatrack.planning.mpc import MOVING_DISCS, Linearization, MPCConfig
 
 
 class IpoptReference:
@@ -20,9 +20,9 @@ class IpoptReference:
     def __init__(self, config: MPCConfig | None = None, tol: float = 1e-10) -> None:
         self.config = cfg = config or MPCConfig()
         H, M = cfg.horizon, cfg.n_obstacle_points
-        R = H * (1 + M)
+        R = H * (MOVING_DISCS + M)
         self.n_rows = R
-        row_step = np.repeat(np.arange(1, H + 1), 1 + M)
+        row_step = np.repeat(np.arange(1, H + 1), MOVING_DISCS + M)
         X, U, S = ca.SX.sym("X", 3, H), ca.SX.sym("U", 3, H), ca.SX.sym("S", H)  # one slack per step
         Xb, Ub = ca.SX.sym("Xb", 3, H), ca.SX.sym("Ub", 3, H)
         C, radius, active = ca.SX.sym("C", 2, R), ca.SX.sym("radius", R), ca.SX.sym("active", R)
