@@ -332,7 +332,8 @@ def keepout_targets(obstacles: Obstacles, config: MPCConfig) -> tuple[np.ndarray
     """Every keep-out disc the plan must respect, for the clearance check.
 
     Returns ``steps`` (K,) in 1..H, ``centres`` (K, 2) m, ``radii`` (K,) m: the opponent's and the
-    target's predicted discs and each obstacle point within ``obstacle_range`` of the origin plus the distance the plan can travel.
+    target's predicted discs and each obstacle point within ``obstacle_range`` of the origin plus the
+    distance the plan can travel.
     """
     H = config.horizon
     steps_all = np.arange(1, H + 1)
@@ -689,8 +690,8 @@ class MPCSafetyFilter:
         return self._linearize_at(self._call_data(waypoints, state, obstacles), u_bar)
 
     def _call_data(self, waypoints: np.ndarray, state: RobotState, obstacles: Obstacles) -> _CallData:
-        """What every SQP iterate of one call shares: the proposal, the current velocity, the opponent
-        rows and the usable obstacle points."""
+        """What every SQP iterate of one call shares: the proposal, the current velocity, the opponent's
+        and the target's rows and the usable obstacle points."""
         cfg = self.config
         H = cfg.horizon
         w = np.asarray(waypoints, dtype=float).reshape(H, 3)
