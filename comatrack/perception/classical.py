@@ -166,8 +166,8 @@ class ClassicalDetectorConfig:
     """``jump`` (m): range step that splits the scan; ``min_separation`` (m): how far a body stands in front
     of its background; ``max_width`` (m): widest cluster kept; ``body_radius`` (m): lidar surface to body
     centre of a person; ``robot_body_radius`` (m): of a robot (half the robot dog's width, the side the
-    lidar mostly strikes); ``box_radius`` (m): half-width of the drawn person box; ``person_height`` (m): height of the
-    drawn person box; ``skin_threshold``: head-window skin fraction above the background's that makes a
+    lidar mostly strikes); ``box_radius`` (m): half-width of the drawn person box; ``person_height`` (m):
+    height of the drawn person box; ``skin_threshold``: head-window skin fraction above the background's that makes a
     person; ``skin_tolerance``: chromaticity distance to a skin tone; ``robot_height`` (m) and ``robot_contrast`` (Lab units): the
     robot test; ``robots``: report robots; ``max_range`` (m) of lidar candidates; ``image_candidates``: also
     look for people the lidar misses (too far, hidden behind something low) from skin-coloured head blobs,

@@ -52,8 +52,9 @@ class OracleDetectorConfig:
     """``min_pixels``: smallest mask kept; ``min_height`` (px): shortest box kept; ``fuse``: merge one
     body seen in several views; ``use_lidar``: refine range with the lidar; ``body_radius`` (m): a
     person's surface-to-centre distance for the lidar refiner; ``robot_body_radius`` (m): a robot's (half
-    the width of the robot dog's body, which the lidar mostly strikes from the side); ``pixel_sigma`` (px): box-edge noise for the floor covariance; ``robots``: report robots; ``robot_height`` (m):
-    used to place a robot whose bottom is not visible."""
+    the width of the robot dog's body, which the lidar mostly strikes from the side); ``pixel_sigma``
+    (px): box-edge noise for the floor covariance; ``robots``: report robots; ``robot_height`` (m): used
+    to place a robot whose bottom is not visible."""
 
     min_pixels: int = 4
     min_height: float = 0.0
