@@ -23,7 +23,7 @@ from .common import check_cameras, check_images, clean_lidar, detection_image, m
 from .language import parse_instruction
 from .networks import (CLASSES, CropEncoder, DetectorNet, TextEncoder, Vocabulary, crop_batch, decode,
                        fuse_batchnorm)
-from .projection import NOMINAL_HEIGHT, LidarRefiner, fuse_views, locate
+from .projection import NOMINAL_HEIGHT, fuse_views, locate, refiners_by_label
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "data" / "perception_cnn.pt"
 
@@ -107,8 +107,7 @@ class CNNDetector:
         self.config = make_config(CNNDetectorConfig, config, overrides)
         self.models = load_models(self.config.checkpoint)
         self.threshold = self.models.threshold if self.config.threshold is None else self.config.threshold
-        self._refiners = {"person": LidarRefiner(body_radius=self.config.body_radius),
-                          "robot": LidarRefiner(body_radius=self.config.robot_body_radius)}
+        self._refiners = refiners_by_label(self.config.body_radius, self.config.robot_body_radius)
 
     def detect(self, observation: Observation) -> list[Detection]:
         check_cameras(observation)

@@ -15,7 +15,7 @@ from comatrack.contract import SEG_PERSON_BASE, SEG_ROBOT_BASE, VIEWS, Detection
 from comatrack.registry import register
 
 from .common import PerceptionInputError, check_cameras, clean_lidar, make_config, require
-from .projection import NOMINAL_HEIGHT, LidarRefiner, fuse_views, locate
+from .projection import NOMINAL_HEIGHT, fuse_views, locate, refiners_by_label
 
 
 def seg_label(seg_id: int) -> str | None:
@@ -81,8 +81,7 @@ class OracleDetector:
 
     def __init__(self, config: OracleDetectorConfig | None = None, **overrides: Any) -> None:
         self.config = make_config(OracleDetectorConfig, config, overrides)
-        self._refiners = {"person": LidarRefiner(body_radius=self.config.body_radius),
-                          "robot": LidarRefiner(body_radius=self.config.robot_body_radius)}
+        self._refiners = refiners_by_label(self.config.body_radius, self.config.robot_body_radius)
 
     def detect(self, observation: Observation) -> list[Detection]:
         """Per-view boxes of every person/robot id in the mask, fused across views by id."""

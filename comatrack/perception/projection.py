@@ -136,6 +136,12 @@ class LidarRefiner:
         return distance * direction, cov, True
 
 
+def refiners_by_label(person_radius: float, robot_radius: float) -> dict[str, LidarRefiner]:
+    """One :class:`LidarRefiner` per detection label: a person's body and a robot's differ in how far
+    their centre lies behind the surface the lidar strikes (m)."""
+    return {"person": LidarRefiner(body_radius=person_radius), "robot": LidarRefiner(body_radius=robot_radius)}
+
+
 def fuse_views(detections: Sequence[Detection], distance: float = 0.6) -> list[Detection]:
     """Merge detections of one object seen in different views into one detection.
 
