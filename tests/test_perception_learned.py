@@ -82,6 +82,40 @@ def test_decode_places_peaks_and_keeps_images_apart() -> None:
     assert [[(list(b), s, c) for b, s, c in d] for d in batched] == [[(list(b), s, c) for b, s, c in d] for d in alone]
 
 
+def _decode_reference(heat, size, offset, threshold, max_per_image=16, nms_iou=0.5, stride=4):
+    """``decode`` written peak by peak, image by image (the vectorised one must agree exactly)."""
+    best, cls = torch.sigmoid(heat).max(dim=1)
+    peaks = (best == torch.nn.functional.max_pool2d(best[:, None], 3, 1, 1)[:, 0]) & (best >= threshold)
+    out = []
+    for b in range(heat.shape[0]):
+        ys, xs = torch.nonzero(peaks[b], as_tuple=True)
+        dets = []
+        for k in torch.argsort(best[b, ys, xs], descending=True)[:max_per_image].tolist():
+            y, x = int(ys[k]), int(xs[k])
+            cx, cy = (x + 0.5 + float(offset[b, 0, y, x])) * stride, (y + 0.5 + float(offset[b, 1, y, x])) * stride
+            w = float(torch.exp(size[b, 0, y, x].clamp(-3, 4))) * stride
+            h = float(torch.exp(size[b, 1, y, x].clamp(-3, 4))) * stride
+            box = np.array([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
+            if all(box_iou(box, kept)[0, 0] <= nms_iou for kept, _, _ in dets):
+                dets.append((box, float(best[b, y, x]), int(cls[b, y, x])))
+        out.append(dets)
+    return out
+
+
+@pytest.mark.parametrize("threshold", [0.05, 0.99])  # every image at the cap of 16; some under it
+def test_decode_matches_a_peak_by_peak_reference(threshold: float) -> None:
+    rng = torch.Generator().manual_seed(1)
+    heat, size = 2 * torch.randn(5, 2, 24, 32, generator=rng), torch.randn(5, 2, 24, 32, generator=rng)
+    heat[3] = -9.0  # an image without peaks between others
+    offset = torch.rand(5, 2, 24, 32, generator=rng) - 0.5
+    got, want = decode(heat, size, offset, threshold), _decode_reference(heat, size, offset, threshold)
+    assert [len(d) for d in got] == [len(d) for d in want] and len(got[3]) == 0
+    for g, w in zip(got, want):
+        for (gb, gs, gc), (wb, ws, wc) in zip(g, w):
+            np.testing.assert_allclose(gb, wb, rtol=0, atol=1e-9)
+            assert gs == ws and gc == wc
+
+
 def test_robot_detections_use_the_robot_body_radius() -> None:
     data = pytest.importorskip("comatrack.learning.perception_data")
     frames = data.collect("duel-static", "val", [0], every=10, steps=20)  # the opponent is ahead

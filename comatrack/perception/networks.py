@@ -179,21 +179,23 @@ def decode(heat: torch.Tensor, size: torch.Tensor, offset: torch.Tensor, thresho
     prob = torch.sigmoid(heat)
     best, cls = prob.max(dim=1)  # (B, h, w)
     peaks = (best == F.max_pool2d(best[:, None], 3, 1, 1)[:, 0]) & (best >= threshold)
+    bs, ys, xs = torch.nonzero(peaks, as_tuple=True)  # row-major: by image, then y, then x
+    # one gather and one conversion for every peak of the batch (the per-peak tensor reads dominated)
+    scores = best[bs, ys, xs]
+    classes = cls[bs, ys, xs].numpy()
+    half = torch.exp(size[bs, :, ys, xs].clamp(-3, 4)).numpy().astype(float) * (stride / 2)  # (K, 2) w/2, h/2
+    centre = (np.column_stack([xs.numpy(), ys.numpy()]) + 0.5 + offset[bs, :, ys, xs].numpy().astype(float)) * stride
+    boxes = np.concatenate([centre - half, centre + half], axis=1)  # (K, 4)
+    image_of = bs.numpy()
     results = []
     for b in range(heat.shape[0]):
-        ys, xs = torch.nonzero(peaks[b], as_tuple=True)
-        scores = best[b, ys, xs]
-        order = torch.argsort(scores, descending=True)[:max_per_image]
+        rows = np.flatnonzero(image_of == b)
+        order = rows[torch.argsort(scores[rows], descending=True)[:max_per_image].numpy()] if rows.size else rows
         dets = []
         for k in order.tolist():
-            y, x = int(ys[k]), int(xs[k])
-            cx = (x + 0.5 + float(offset[b, 0, y, x])) * stride
-            cy = (y + 0.5 + float(offset[b, 1, y, x])) * stride
-            bw = float(torch.exp(size[b, 0, y, x].clamp(-3, 4))) * stride
-            bh = float(torch.exp(size[b, 1, y, x].clamp(-3, 4))) * stride
-            box = np.array([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2])
+            box = boxes[k]
             if all(_iou(box, kept) <= nms_iou for kept, _, _ in dets):  # peaks arrive best first
-                dets.append((box, float(scores[k]), int(cls[b, y, x])))
+                dets.append((box, float(scores[k]), int(classes[k])))
         results.append(dets)
     return results
 
