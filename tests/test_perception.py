@@ -111,6 +111,37 @@ def test_lidar_refiner_takes_the_surface_that_agrees_with_the_image() -> None:
     assert abs(refined_range(2.9, guess=3.0, var=0.5) - 2.4) < 0.02
 
 
+def test_robot_surface_grows_past_a_box_that_covers_part_of_the_body() -> None:
+    """A robot dog broadside at 0.8 m (a 0.6 m flat side, bearing 0.4 rad) whose box covers only its right
+    part, as when the image's edge cuts it: growing the surface along the scan finds the body's centre;
+    the growth stops at a range jump (a wall 3 m away) and at ``cluster_extent`` along a long wall."""
+    angles = np.linspace(-np.pi, np.pi, 120, endpoint=False)  # 3 degrees apart, as the env's lidar
+    side = 0.8 / np.cos(angles - 0.4)
+    on_body = np.abs(0.8 * np.tan(angles - 0.4)) <= 0.3
+    ranges = np.where(on_body, side, 3.0)
+    guess, cov, box = 0.95 * np.array([np.cos(0.25), np.sin(0.25)]), np.eye(2) * 0.05, (0.25, 0.12)
+    true_centre = 0.95 * np.array([np.cos(0.4), np.sin(0.4)])  # 0.15 m behind the side's middle
+    plain, _, _ = LidarRefiner(body_radius=0.15).refine(guess, cov, box, ranges, angles, ranges < 7.9)
+    grown, grown_cov, refined = LidarRefiner(body_radius=0.15, cluster_gap=0.2).refine(
+        guess, cov, box, ranges, angles, ranges < 7.9)
+    assert refined
+    assert np.linalg.norm(plain - true_centre) > 0.1  # pulled toward the box
+    assert np.linalg.norm(grown - true_centre) < 0.05
+    assert np.trace(grown_cov) > 0  # (a valid covariance)
+    wall = np.where(np.abs(angles) < 1.5, 0.8 / np.cos(angles), 3.0)  # a flat wall 0.8 m ahead, 3 m wide
+    capped, _, _ = LidarRefiner(body_radius=0.15, cluster_gap=0.2, cluster_extent=0.7).refine(
+        np.array([0.95, 0.0]), cov, (0.0, 0.05), wall, angles, wall < 7.9)
+    uncapped, _, _ = LidarRefiner(body_radius=0.15, cluster_gap=0.2, cluster_extent=5.0).refine(
+        np.array([0.95, 0.0]), cov, (0.0, 0.05), wall, angles, wall < 7.9)
+    assert abs(np.arctan2(capped[1], capped[0])) < 0.05  # grown on both sides alike
+    assert abs(np.linalg.norm(capped) - 0.97) < 0.02  # returns within +-0.35 m: mean range 0.82 m, + 0.15
+    assert np.linalg.norm(uncapped) > 1.1  # without the cap it runs along the wall until the range steps
+    with pytest.raises(ValueError, match="cluster_gap"):
+        LidarRefiner(cluster_gap=-0.1)
+    with pytest.raises(ValueError, match="cluster_extent"):
+        LidarRefiner(cluster_extent=0.0)
+
+
 def test_fusion_merges_one_person_seen_in_two_views_only() -> None:
     a = Detection("front", np.array([120.0, 10, 128, 60]), 0.9, floor_xy=np.array([2.0, -2.0]),
                   floor_cov=np.eye(2) * 0.04, embedding=np.array([1.0, 0.0]))

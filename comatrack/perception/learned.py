@@ -78,6 +78,8 @@ class CNNDetectorConfig:
     ``fuse_distance`` (m): floor distance merging one body seen in two views; ``use_lidar``: refine range;
     ``body_radius`` (m): a person's surface-to-centre distance for the lidar refiner; ``robot_body_radius``
     (m): a robot's (half the width of the robot dog's body, which the lidar mostly strikes from the side);
+    ``robot_cluster_gap`` (m): a robot's lidar surface grows past its box while neighbouring returns are
+    this close in range (0: only the rays inside the box; see :class:`~.projection.LidarRefiner`);
     ``pixel_sigma`` (px): box-edge noise; ``robot_height`` (m); ``robots``."""
 
     checkpoint: str = str(DEFAULT_CHECKPOINT)
@@ -86,6 +88,7 @@ class CNNDetectorConfig:
     use_lidar: bool = True
     body_radius: float = 0.2
     robot_body_radius: float = 0.15
+    robot_cluster_gap: float = 0.2
     pixel_sigma: float = 1.0
     robot_height: float = 0.4
     robots: bool = True
@@ -95,6 +98,7 @@ class CNNDetectorConfig:
         require(self.fuse_distance > 0, "fuse_distance", "must be > 0")
         require(self.body_radius >= 0, "body_radius", "must be >= 0")
         require(self.robot_body_radius >= 0, "robot_body_radius", "must be >= 0")
+        require(self.robot_cluster_gap >= 0, "robot_cluster_gap", "must be >= 0")
         require(self.pixel_sigma > 0, "pixel_sigma", "must be > 0")
         require(self.robot_height > 0, "robot_height", "must be > 0")
 
@@ -107,7 +111,8 @@ class CNNDetector:
         self.config = make_config(CNNDetectorConfig, config, overrides)
         self.models = load_models(self.config.checkpoint)
         self.threshold = self.models.threshold if self.config.threshold is None else self.config.threshold
-        self._refiners = refiners_by_label(self.config.body_radius, self.config.robot_body_radius)
+        self._refiners = refiners_by_label(self.config.body_radius, self.config.robot_body_radius,
+                                           self.config.robot_cluster_gap)
 
     def detect(self, observation: Observation) -> list[Detection]:
         check_cameras(observation)

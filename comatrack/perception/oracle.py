@@ -52,7 +52,9 @@ class OracleDetectorConfig:
     """``min_pixels``: smallest mask kept; ``min_height`` (px): shortest box kept; ``fuse``: merge one
     body seen in several views; ``use_lidar``: refine range with the lidar; ``body_radius`` (m): a
     person's surface-to-centre distance for the lidar refiner; ``robot_body_radius`` (m): a robot's (half
-    the width of the robot dog's body, which the lidar mostly strikes from the side); ``pixel_sigma``
+    the width of the robot dog's body, which the lidar mostly strikes from the side);
+    ``robot_cluster_gap`` (m): a robot's lidar surface grows past its box while neighbouring returns are
+    this close in range (0: only the rays inside the box; see :class:`~.projection.LidarRefiner`); ``pixel_sigma``
     (px): box-edge noise for the floor covariance; ``robots``: report robots; ``robot_height`` (m): used
     to place a robot whose bottom is not visible."""
 
@@ -62,6 +64,7 @@ class OracleDetectorConfig:
     use_lidar: bool = True
     body_radius: float = 0.2
     robot_body_radius: float = 0.15
+    robot_cluster_gap: float = 0.2
     pixel_sigma: float = 1.0
     robots: bool = True
     robot_height: float = 0.4
@@ -72,6 +75,7 @@ class OracleDetectorConfig:
         require(self.min_height >= 0, "min_height", "must be >= 0")
         require(self.body_radius >= 0, "body_radius", "must be >= 0")
         require(self.robot_body_radius >= 0, "robot_body_radius", "must be >= 0")
+        require(self.robot_cluster_gap >= 0, "robot_cluster_gap", "must be >= 0")
         require(self.pixel_sigma > 0, "pixel_sigma", "must be > 0")
 
 
@@ -81,7 +85,8 @@ class OracleDetector:
 
     def __init__(self, config: OracleDetectorConfig | None = None, **overrides: Any) -> None:
         self.config = make_config(OracleDetectorConfig, config, overrides)
-        self._refiners = refiners_by_label(self.config.body_radius, self.config.robot_body_radius)
+        self._refiners = refiners_by_label(self.config.body_radius, self.config.robot_body_radius,
+                                           self.config.robot_cluster_gap)
 
     def detect(self, observation: Observation) -> list[Detection]:
         """Per-view boxes of every person/robot id in the mask, fused across views by id."""

@@ -93,16 +93,26 @@ class LidarRefiner:
     ``body_radius`` (m): distance from the struck surface to the body centre; ``window`` (m): how far the
     lidar range may differ from the image estimate (the larger of this and 3 sigma); ``range_sigma`` (m):
     radial standard deviation of the refined point.
+
+    ``cluster_gap`` (m, 0 = off): the surface grows ray by ray beyond the box's bearing while neighbouring
+    returns differ in range by at most this, up to ``cluster_extent`` (m) end to end. A body cut by the
+    image's side edge, or wider than its box (a robot dog seen from the side, 0.6 m long), is then
+    located from all of its returns rather than from the part inside the box, which puts its centre
+    too far toward the box.
     """
 
     body_radius: float = 0.2
     window: float = 1.0
     range_sigma: float = 0.05
+    cluster_gap: float = 0.0
+    cluster_extent: float = 0.7
 
     def __post_init__(self) -> None:
         require(self.body_radius >= 0, "body_radius", "must be >= 0")
         require(self.window > 0, "window", "must be > 0")
         require(self.range_sigma > 0, "range_sigma", "must be > 0")
+        require(self.cluster_gap >= 0, "cluster_gap", "must be >= 0")
+        require(self.cluster_extent > 0, "cluster_extent", "must be > 0")
 
     def refine(self, floor_xy: np.ndarray, floor_cov: np.ndarray, bearing: tuple[float, float],
                ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -127,6 +137,9 @@ class LidarRefiner:
             body = surfaces[int(np.argmin(miss))]  # the nearest surface contradicts a confident image estimate
         surface = np.zeros_like(candidates)
         surface[body[ranges[body] <= ranges[body[0]] + depth]] = True
+        if self.cluster_gap > 0:
+            surface = self._grow(surface, ranges, angles, valid)
+            half = max(half, self._half_span(surface, angles))
         angle = float(np.arctan2(np.mean(np.sin(angles[surface])), np.mean(np.cos(angles[surface]))))
         distance = float(np.mean(ranges[surface])) + self.body_radius
         direction = np.array([np.cos(angle), np.sin(angle)])
@@ -136,10 +149,49 @@ class LidarRefiner:
         return distance * direction, cov, True
 
 
-def refiners_by_label(person_radius: float, robot_radius: float) -> dict[str, LidarRefiner]:
+    def _grow(self, surface: np.ndarray, ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """The surface (N,) bool extended outward in bearing, one neighbouring ray at a time on alternate
+        sides, while each new return lies within ``cluster_gap`` in range of the last one on its side and
+        the whole stays within ``cluster_extent`` end to end."""
+        mid = float(np.arctan2(np.mean(np.sin(angles[surface])), np.mean(np.cos(angles[surface]))))
+        order = np.argsort(wrap_angle(angles - mid), kind="stable")  # rays by bearing about the surface
+        inside = np.flatnonzero(surface[order])
+        ends = [int(inside[0]), int(inside[-1])]
+        points = ranges[:, None] * np.column_stack([np.cos(angles), np.sin(angles)])
+        grown = surface.copy()
+        open_sides = [True, True]
+        while any(open_sides):
+            for side, step in ((0, -1), (1, 1)):
+                if not open_sides[side]:
+                    continue
+                nxt = ends[side] + step
+                if not 0 <= nxt < len(order):
+                    open_sides[side] = False
+                    continue
+                ray, last, other = order[nxt], order[ends[side]], order[ends[1 - side]]
+                if (not valid[ray] or abs(ranges[ray] - ranges[last]) > self.cluster_gap
+                        or np.linalg.norm(points[ray] - points[other]) > self.cluster_extent):
+                    open_sides[side] = False
+                    continue
+                grown[ray] = True
+                ends[side] = nxt
+        return grown
+
+    @staticmethod
+    def _half_span(surface: np.ndarray, angles: np.ndarray) -> float:
+        """Half the bearing interval (rad) a surface's rays span."""
+        mid = float(np.arctan2(np.mean(np.sin(angles[surface])), np.mean(np.cos(angles[surface]))))
+        rel = wrap_angle(angles[surface] - mid)
+        return 0.5 * float(np.max(rel) - np.min(rel))
+
+
+def refiners_by_label(person_radius: float, robot_radius: float, robot_cluster_gap: float = 0.0
+                      ) -> dict[str, LidarRefiner]:
     """One :class:`LidarRefiner` per detection label: a person's body and a robot's differ in how far
-    their centre lies behind the surface the lidar strikes (m)."""
-    return {"person": LidarRefiner(body_radius=person_radius), "robot": LidarRefiner(body_radius=robot_radius)}
+    their centre lies behind the surface the lidar strikes (m); ``robot_cluster_gap`` (m) lets a robot's
+    surface grow past its box (see :class:`LidarRefiner`)."""
+    return {"person": LidarRefiner(body_radius=person_radius),
+            "robot": LidarRefiner(body_radius=robot_radius, cluster_gap=robot_cluster_gap)}
 
 
 def fuse_views(detections: Sequence[Detection], distance: float = 0.6) -> list[Detection]:
