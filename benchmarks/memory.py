@@ -5,7 +5,8 @@ opponent robot) through each memory and prints the median and 90th-percentile wa
 (goal: <= 1 ms on one core). Run ``taskset -c 0 python benchmarks/memory.py [--steps 600] [--repeats 5]``.
 
 Identity (``--sim SUITE``): drives ``--episodes`` episodes of a split with the privileged expert, records
-what the detector (``--detector oracle|classical|...``, hsv embedder, keyword grounder) reports each step
+what the detector (``--detector oracle|classical|cnn``), embedder (``--embedder``, default hsv) and grounder
+(``--grounder``, default keyword; the learned pipeline's are ``cnn`` and ``text``) report each step
 with :class:`comatrack.memory.evaluation.EpisodeRecorder` (ground truth from the oracle's ``seg_id`` or,
 for other detectors, from the segmentation pixels under each detection's box, so a noisy floor point does
 not change who was detected; ``--radius R`` relabels by floor position within R m instead), replays the
@@ -78,7 +79,8 @@ def box_identity(segmentation, det, min_share: float = 0.2):
     return int(ids[np.argmax(counts)])
 
 
-def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_steps: int | None = None):
+def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_steps: int | None = None,
+               embedder_name: str = "hsv", grounder_name: str = "keyword"):
     """Expert-driven simulator episodes recorded as memory-evaluation episodes (imports sim lazily)."""
     import comatrack.perception  # noqa: F401  (registers the perception stages)
     from comatrack.contract import Observation
@@ -88,8 +90,8 @@ def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_st
 
     env = TrackEnv(suite=suite, split=split, observe_segmentation=True, episode_count=episodes, max_steps=max_steps)
     expert = env.expert()
-    detector, embedder = build("detector", detector_name), build("embedder", "hsv")
-    grounder = build("grounder", "keyword")
+    detector, embedder = build("detector", detector_name), build("embedder", embedder_name)
+    grounder = build("grounder", grounder_name)
     out = []
     for index in range(episodes):
         obs, info = env.reset(options={"episode_index": index})
@@ -118,13 +120,14 @@ def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_st
 def sim_identity(args: argparse.Namespace) -> None:
     from comatrack.memory.evaluation import evaluate_memory, load_episodes, relabel, save_episodes
 
-    source = f"{args.sim}/{args.split}, detector {args.detector}"
+    source = f"{args.sim}/{args.split}, detector {args.detector}, embedder {args.embedder}, grounder {args.grounder}"
     if args.cache and os.path.exists(args.cache):
         episodes = load_episodes(args.cache)[: args.episodes]
         source = f"the recording {args.cache}"  # the flags need not match what it was recorded with
         print(f"loaded {len(episodes)} recorded episodes from {args.cache}")
     else:
-        episodes = record_sim(args.sim, args.split, args.detector, args.episodes, args.max_steps)
+        episodes = record_sim(args.sim, args.split, args.detector, args.episodes, args.max_steps,
+                              args.embedder, args.grounder)
         if args.cache:
             save_episodes(args.cache, episodes)
             print(f"saved the recorded episodes to {args.cache}")
@@ -150,6 +153,9 @@ def main() -> None:
     parser.add_argument("--sim", default=None, help="suite to measure identity metrics on (at, dt, ...)")
     parser.add_argument("--split", default="val", help="split of --sim episodes")
     parser.add_argument("--detector", default="oracle", help="registered detector for --sim")
+    parser.add_argument("--embedder", default="hsv", help="registered embedder for --sim (the learned pipeline's: cnn)")
+    parser.add_argument("--grounder", default="keyword", help="registered grounder for --sim (the learned pipeline's: "
+                        "text)")
     parser.add_argument("--episodes", type=int, default=20, help="episodes for --sim")
     parser.add_argument("--max-steps", type=int, default=None, help="episode cap for --sim (default: the episode's)")
     parser.add_argument("--cache", default=None, help="npz of recorded --sim episodes: loaded if it exists, "
