@@ -121,13 +121,14 @@ def test_robot_surface_grows_past_a_box_that_covers_part_of_the_body() -> None:
     ranges = np.where(on_body, side, 3.0)
     guess, cov, box = 0.95 * np.array([np.cos(0.25), np.sin(0.25)]), np.eye(2) * 0.05, (0.25, 0.12)
     true_centre = 0.95 * np.array([np.cos(0.4), np.sin(0.4)])  # 0.15 m behind the side's middle
-    plain, _, _ = LidarRefiner(body_radius=0.15).refine(guess, cov, box, ranges, angles, ranges < 7.9)
+    plain, plain_cov, _ = LidarRefiner(body_radius=0.15).refine(guess, cov, box, ranges, angles, ranges < 7.9)
     grown, grown_cov, refined = LidarRefiner(body_radius=0.15, cluster_gap=0.2).refine(
         guess, cov, box, ranges, angles, ranges < 7.9)
     assert refined
     assert np.linalg.norm(plain - true_centre) > 0.1  # pulled toward the box
     assert np.linalg.norm(grown - true_centre) < 0.05
-    assert np.trace(grown_cov) > 0  # (a valid covariance)
+    # the spread is still the box's (a wider one would inflate the MPC's keep-out around a robot located well)
+    np.testing.assert_allclose(np.linalg.eigvalsh(grown_cov), np.linalg.eigvalsh(plain_cov), rtol=0.05)
     wall = np.where(np.abs(angles) < 1.5, 0.8 / np.cos(angles), 3.0)  # a flat wall 0.8 m ahead, 3 m wide
     capped, _, _ = LidarRefiner(body_radius=0.15, cluster_gap=0.2, cluster_extent=0.7).refine(
         np.array([0.95, 0.0]), cov, (0.0, 0.05), wall, angles, wall < 7.9)

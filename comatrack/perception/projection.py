@@ -138,8 +138,9 @@ class LidarRefiner:
         surface = np.zeros_like(candidates)
         surface[body[ranges[body] <= ranges[body[0]] + depth]] = True
         if self.cluster_gap > 0:
+            # the centre comes from the whole body, so its spread stays the box's: a sigma from the grown
+            # span would inflate the MPC's keep-out disc around a robot it already locates well
             surface = self._grow(surface, ranges, angles, valid)
-            half = max(half, self._half_span(surface, angles))
         angle = float(np.arctan2(np.mean(np.sin(angles[surface])), np.mean(np.cos(angles[surface]))))
         distance = float(np.mean(ranges[surface])) + self.body_radius
         direction = np.array([np.cos(angle), np.sin(angle)])
@@ -147,7 +148,6 @@ class LidarRefiner:
         tangential_sigma = max(distance * max(half, 0.01) * 0.5, 0.02)
         cov = (self.range_sigma ** 2) * np.outer(direction, direction) + tangential_sigma ** 2 * np.outer(normal, normal)
         return distance * direction, cov, True
-
 
     def _grow(self, surface: np.ndarray, ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """The surface (N,) bool extended outward in bearing, one neighbouring ray at a time on alternate
@@ -176,13 +176,6 @@ class LidarRefiner:
                 grown[ray] = True
                 ends[side] = nxt
         return grown
-
-    @staticmethod
-    def _half_span(surface: np.ndarray, angles: np.ndarray) -> float:
-        """Half the bearing interval (rad) a surface's rays span."""
-        mid = float(np.arctan2(np.mean(np.sin(angles[surface])), np.mean(np.cos(angles[surface]))))
-        rel = wrap_angle(angles[surface] - mid)
-        return 0.5 * float(np.max(rel) - np.min(rel))
 
 
 def refiners_by_label(person_radius: float, robot_radius: float, robot_cluster_gap: float = 0.0
