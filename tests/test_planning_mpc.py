@@ -49,7 +49,8 @@ def conflict_instance(rng: np.random.Generator, n_points: int = 0):
 
 
 def opponent_clearance(velocities: np.ndarray, opponent: OpponentBelief, config: MPCConfig) -> np.ndarray:
-    """Independent check: distance of the rolled-out plan to the predicted opponent, minus the safety radius."""
+    """Independent check: distance of the rolled-out plan to the predicted opponent, minus the safety radius
+    (capped at the opponent's current distance, never below contact)."""
     t = np.arange(1, 6) * config.dt
     poses = np.zeros((6, 3))
     for k in range(5):  # Euler-midpoint model written out again
@@ -64,6 +65,8 @@ def opponent_clearance(velocities: np.ndarray, opponent: OpponentBelief, config:
                     for ti in t])
     radius = opponent.radius + config.robot_radius + config.margin + np.minimum(config.covariance_scale * std,
                                                                                 config.max_inflation)
+    # an opponent already nearer (not touching): no nearer than it is now
+    radius = np.maximum(np.minimum(radius, np.linalg.norm(opponent.position)), opponent.radius + config.robot_radius)
     return np.linalg.norm(poses[1:, :2] - centres, axis=1) - radius
 
 
@@ -197,6 +200,25 @@ def test_keeps_the_following_distance_to_the_target(mpc: MPCSafetyFilter, start:
     assert np.min(np.linalg.norm(unaware.waypoints[:, :2] - target.position, axis=1)) < limit - 0.1
     off = MPCSafetyFilter(MPCConfig(target_distance=0.0)).certify(proposal, state, Obstacles(None, body, target))
     np.testing.assert_allclose(off.velocities, unaware.velocities, atol=1e-6)
+
+
+def test_standing_opponent_inside_the_margin_is_passed_not_braked_for(mpc: MPCSafetyFilter) -> None:
+    """A standing robot 0.72 m to the left, inside the keep-out radius (contact 0.6 m, plus margin and
+    inflation) but not touching: the plan may go on as long as it comes no nearer (braking there never
+    ends, duel-static test episode 40); nearer than contact distance, the plan moves off to it."""
+    proposal = rollout(np.tile([1.0, 0.0, 0.0], (5, 1)))
+    state = RobotState(np.array([0.5, 0.0, 0.0]))
+    beside = OpponentBelief(np.array([0.0, 0.72]), np.zeros(2), np.eye(4) * 0.01, True, 0)
+    mpc.reset()
+    plan = mpc.certify(proposal, state, Obstacles(beside, None))
+    assert plan.success and plan.source == "qp"
+    assert np.all(np.linalg.norm(plan.waypoints[:, :2] - beside.position, axis=1) >= 0.72 - CFG.clearance_tolerance)
+    assert plan.waypoints[-1, 0] > 0.3  # it moved on past the robot
+    closer = OpponentBelief(np.array([0.0, 0.55]), np.zeros(2), np.eye(4) * 0.01, True, 0)
+    mpc.reset()
+    away = mpc.certify(proposal, state, Obstacles(closer, None))
+    assert np.all(np.linalg.norm(away.waypoints[:, :2] - closer.position, axis=1)
+                  >= closer.radius + CFG.robot_radius - CFG.clearance_tolerance)  # nearer than contact: it moves off
 
 
 def test_safe_plan_is_returned_unchanged(mpc: MPCSafetyFilter) -> None:

@@ -301,7 +301,10 @@ def predicted_opponent(opponent: OpponentBelief, times: np.ndarray, config: MPCC
 
     The radius is ``opponent.radius + robot_radius + margin + min(covariance_scale * std, max_inflation)``
     with ``std`` the square root of the largest eigenvalue of the predicted position covariance
-    ``S_pp + t (S_pv + S_vp) + t^2 S_vv`` (a (2, 2) covariance is read as position-only).
+    ``S_pp + t (S_pv + S_vp) + t^2 S_vv`` (a (2, 2) covariance is read as position-only); when the
+    opponent is nearer than that now, but not in contact (``opponent.radius + robot_radius``), its current
+    distance, as for the target: the plan may not come nearer, and may still move aside (inside the
+    radius the QP would be infeasible, and braking beside a standing robot never ends).
     """
     t = np.asarray(times, dtype=float).reshape(-1)
     centres = np.asarray(opponent.position, float)[None, :2] + t[:, None] * np.asarray(opponent.velocity, float)[None, :2]
@@ -316,7 +319,10 @@ def predicted_opponent(opponent: OpponentBelief, times: np.ndarray, config: MPCC
     b = 0.5 * (sigma[:, 0, 1] + sigma[:, 1, 0])
     largest = 0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b)  # closed-form eigenvalue of a 2x2
     inflation = np.minimum(config.covariance_scale * np.sqrt(np.maximum(largest, 0.0)), config.max_inflation)
-    return centres, inflation + float(opponent.radius) + config.robot_radius + config.margin
+    contact = float(opponent.radius) + config.robot_radius
+    radii = inflation + contact + config.margin
+    now = float(np.linalg.norm(np.asarray(opponent.position, float)[:2]))
+    return centres, np.maximum(np.minimum(radii, now), contact)
 
 
 def predicted_target(target: TargetBelief, times: np.ndarray, config: MPCConfig) -> tuple[np.ndarray, float]:
