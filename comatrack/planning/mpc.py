@@ -302,9 +302,10 @@ def predicted_opponent(opponent: OpponentBelief, times: np.ndarray, config: MPCC
     The radius is ``opponent.radius + robot_radius + margin + min(covariance_scale * std, max_inflation)``
     with ``std`` the square root of the largest eigenvalue of the predicted position covariance
     ``S_pp + t (S_pv + S_vp) + t^2 S_vv`` (a (2, 2) covariance is read as position-only); when the
-    opponent is nearer than that now, but not in contact (``opponent.radius + robot_radius``), its current
-    distance, as for the target: the plan may not come nearer, and may still move aside (inside the
-    radius the QP would be infeasible, and braking beside a standing robot never ends).
+    opponent is nearer than that now, its current distance, but never less than the contact distance
+    ``opponent.radius + robot_radius``, as for the target: the plan may not come nearer, and may still
+    move aside (inside the radius the QP would be infeasible, and braking beside a standing robot never
+    ends).
     """
     t = np.asarray(times, dtype=float).reshape(-1)
     centres = np.asarray(opponent.position, float)[None, :2] + t[:, None] * np.asarray(opponent.velocity, float)[None, :2]
