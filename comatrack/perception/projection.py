@@ -141,7 +141,7 @@ class LidarRefiner:
             # the centre comes from the whole body, so its spread stays the box's: a sigma from the grown
             # span would inflate the MPC's keep-out disc around a robot it already locates well
             surface = self._grow(surface, ranges, angles, valid)
-        angle = float(np.arctan2(np.mean(np.sin(angles[surface])), np.mean(np.cos(angles[surface]))))
+        angle = _mean_bearing(angles[surface])
         distance = float(np.mean(ranges[surface])) + self.body_radius
         direction = np.array([np.cos(angle), np.sin(angle)])
         normal = np.array([-direction[1], direction[0]])
@@ -153,8 +153,7 @@ class LidarRefiner:
         """The surface (N,) bool extended outward in bearing, one neighbouring ray at a time on alternate
         sides, while each new return lies within ``cluster_gap`` in range of the last one on its side and
         the whole stays within ``cluster_extent`` end to end."""
-        mid = float(np.arctan2(np.mean(np.sin(angles[surface])), np.mean(np.cos(angles[surface]))))
-        order = np.argsort(wrap_angle(angles - mid), kind="stable")  # rays by bearing about the surface
+        order = np.argsort(wrap_angle(angles - _mean_bearing(angles[surface])), kind="stable")  # rays by bearing about the surface
         inside = np.flatnonzero(surface[order])
         ends = [int(inside[0]), int(inside[-1])]
         points = ranges[:, None] * np.column_stack([np.cos(angles), np.sin(angles)])
@@ -176,6 +175,11 @@ class LidarRefiner:
                 grown[ray] = True
                 ends[side] = nxt
         return grown
+
+
+def _mean_bearing(angles: np.ndarray) -> float:
+    """Circular mean (rad) of bearings (N,) rad."""
+    return float(np.arctan2(np.mean(np.sin(angles)), np.mean(np.cos(angles))))
 
 
 def refiners_by_label(person_radius: float, robot_radius: float, robot_cluster_gap: float = 0.0

@@ -335,6 +335,18 @@ def predicted_target(target: TargetBelief, times: np.ndarray, config: MPCConfig)
     return centres, min(config.target_distance, float(np.linalg.norm(position)))
 
 
+def moving_discs(obstacles: Obstacles, times: np.ndarray, config: MPCConfig) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """The ``MOVING_DISCS`` predicted discs in keep-out row order, the opponent's then the target's, each as
+    centres (K, 2) m and radii (K,) m at ``times`` (K,) s, or ``None`` when absent (the target also when
+    ``target_distance`` is 0)."""
+    opponent = None if obstacles.opponent is None else predicted_opponent(obstacles.opponent, times, config)
+    target = None
+    if obstacles.target is not None and config.target_distance > 0:
+        centres, radius = predicted_target(obstacles.target, times, config)
+        target = (centres, np.full(len(centres), radius))
+    return [opponent, target]
+
+
 def keepout_targets(obstacles: Obstacles, config: MPCConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every keep-out disc the plan must respect, for the clearance check.
 
@@ -345,16 +357,11 @@ def keepout_targets(obstacles: Obstacles, config: MPCConfig) -> tuple[np.ndarray
     H = config.horizon
     steps_all = np.arange(1, H + 1)
     steps, centres, radii = [], [], []
-    if obstacles.opponent is not None:
-        c, r = predicted_opponent(obstacles.opponent, steps_all * config.dt, config)
-        steps.append(steps_all)
-        centres.append(c)
-        radii.append(r)
-    if obstacles.target is not None and config.target_distance > 0:
-        c, r = predicted_target(obstacles.target, steps_all * config.dt, config)
-        steps.append(steps_all)
-        centres.append(c)
-        radii.append(np.full(H, r))
+    for disc in moving_discs(obstacles, steps_all * config.dt, config):
+        if disc is not None:
+            steps.append(steps_all)
+            centres.append(disc[0])
+            radii.append(disc[1])
     points = _finite_points(obstacles.points)
     reach = config.obstacle_range + H * config.dt * max(config.max_speed[:2])
     points = points[np.linalg.norm(points, axis=1) <= reach]
@@ -495,9 +502,8 @@ class MPCSafetyFilter:
         self.n_rows = H * per_step
         self._row_step = np.repeat(np.arange(1, H + 1), per_step)
         self._row_step.setflags(write=False)
-        self._opponent_rows = np.arange(H) * per_step
-        self._target_rows = self._opponent_rows + 1
-        self._point_rows = self._opponent_rows[:, None] + MOVING_DISCS + np.arange(M)[None, :]  # (H, M)
+        self._step_rows = np.arange(H) * per_step  # each step's first row: its moving discs, then its points
+        self._point_rows = self._step_rows[:, None] + MOVING_DISCS + np.arange(M)[None, :]  # (H, M)
         self._vmax = np.asarray(cfg.max_speed, float)
         self._build_qp()
         self._previous: CertifiedPlan | None = None
@@ -709,15 +715,10 @@ class MPCSafetyFilter:
         centres = np.zeros((R, 2))
         radii = np.zeros(R)
         active = np.zeros(R, dtype=bool)
-        times = np.arange(1, H + 1) * cfg.dt
-        if obstacles.opponent is not None:
-            rows = self._opponent_rows
-            c, r = predicted_opponent(obstacles.opponent, times, cfg)
-            centres[rows], radii[rows], active[rows] = c, r + cfg.backoff, True
-        if obstacles.target is not None and cfg.target_distance > 0:
-            rows = self._target_rows
-            c, r = predicted_target(obstacles.target, times, cfg)
-            centres[rows], radii[rows], active[rows] = c, r + cfg.backoff, True
+        for offset, disc in enumerate(moving_discs(obstacles, np.arange(1, H + 1) * cfg.dt, cfg)):
+            if disc is not None:
+                rows = self._step_rows + offset
+                centres[rows], radii[rows], active[rows] = disc[0], disc[1] + cfg.backoff, True
         return _CallData(u_prop, x_prop, v0, centres, radii, active, _finite_points(obstacles.points))
 
     def _linearize_at(self, call: _CallData, u_bar: np.ndarray | None) -> Linearization:
