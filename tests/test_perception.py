@@ -255,6 +255,28 @@ def test_oracle_places_a_person_whose_feet_are_hidden_by_a_robot() -> None:
     assert np.linalg.norm(person.floor_xy - [5.0, 0.0]) < 0.5
 
 
+def test_oracle_keeps_a_robot_on_its_largest_part_when_a_sliver_disagrees() -> None:
+    """A robot beside ours, whole in the left view and a sliver at the front view's edge whose lidar rays
+    pass beside it and strike a wall 4.3 m away: the fused point stays on the robot (weighting both put
+    it metres ahead), and the sliver is still listed among the parts."""
+    obs = render(_scene(robots=(SyntheticRobot(0.25, 0.65),)))
+    (robot_id,) = [int(s) for s in np.unique(obs.segmentation["left"]) if s >= 2000]
+    lidar = obs.lidar.copy()
+    lidar[(obs.lidar_angles > np.radians(36)) & (obs.lidar_angles < np.radians(46))] = 4.3
+    walled = dataclasses.replace(obs, lidar=lidar)
+    alone = OracleDetector().detect(walled)
+    front = obs.segmentation["front"].copy()
+    front[51:, :13] = robot_id
+    sliver = dataclasses.replace(walled, segmentation={**obs.segmentation, "front": front})
+    (plain,) = OracleDetector(fuse_distance=1e6).detect(sliver)
+    (robot,) = OracleDetector().detect(sliver)
+    assert np.linalg.norm(plain.floor_xy - alone[0].floor_xy) > 1.0  # the old fusion: near neither part
+    np.testing.assert_allclose(robot.floor_xy, alone[0].floor_xy)
+    assert sorted(view for view, _ in robot.extra["parts"]) == ["front", "left"]
+    with pytest.raises(ValueError, match="fuse_distance"):
+        OracleDetector(fuse_distance=0.0)
+
+
 def test_lidar_clusters_split_at_range_jumps() -> None:
     angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
     ranges = np.full(360, 8.0)

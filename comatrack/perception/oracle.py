@@ -56,7 +56,9 @@ class OracleDetectorConfig:
     ``robot_cluster_gap`` (m): a robot's lidar surface grows past its box while neighbouring returns are
     this close in range (0: only the rays inside the box; see :class:`~.projection.LidarRefiner`); ``pixel_sigma``
     (px): box-edge noise for the floor covariance; ``robots``: report robots; ``robot_height`` (m): used
-    to place a robot whose bottom is not visible."""
+    to place a robot whose bottom is not visible; ``fuse_distance`` (m): a view's part of a body joins the
+    floor point of its largest part only within this distance (a farther part was put on the wrong
+    surface, e.g. a sliver at an image edge whose lidar rays pass beside the body)."""
 
     min_pixels: int = 4
     min_height: float = 0.0
@@ -68,9 +70,11 @@ class OracleDetectorConfig:
     pixel_sigma: float = 1.0
     robots: bool = True
     robot_height: float = 0.4
+    fuse_distance: float = 0.7
 
     def __post_init__(self) -> None:
         require(self.robot_height > 0, "robot_height", "must be > 0")
+        require(self.fuse_distance > 0, "fuse_distance", "must be > 0")
         require(self.min_pixels >= 1, "min_pixels", "must be >= 1")
         require(self.min_height >= 0, "min_height", "must be >= 0")
         require(self.body_radius >= 0, "body_radius", "must be >= 0")
@@ -116,7 +120,7 @@ class OracleDetector:
                                             extra={"seg_id": seg_id, "pixels": pixels, "lidar": refined}))
         if not self.config.fuse:
             return detections
-        return _fuse_by_id(detections)
+        return _fuse_by_id(detections, self.config.fuse_distance)
 
 
 def _bottom_occluded(seg: np.ndarray, box: np.ndarray, seg_id: int) -> bool:
@@ -128,20 +132,24 @@ def _bottom_occluded(seg: np.ndarray, box: np.ndarray, seg_id: int) -> bool:
     return bool(np.mean((below >= SEG_PERSON_BASE) & (below != seg_id)) > 0.3)
 
 
-def _fuse_by_id(detections: list[Detection]) -> list[Detection]:
-    """Merge detections sharing a segmentation id (the oracle knows identity exactly); parts that could
-    not be put on the floor join the group's ``parts`` without moving its floor point."""
+def _fuse_by_id(detections: list[Detection], distance: float) -> list[Detection]:
+    """Merge detections sharing a segmentation id (the oracle knows identity exactly).
+
+    The floor point is the covariance-weighted one of the parts within ``distance`` (m) of the largest
+    located part; the other parts (farther, or not put on the floor) join the group's ``parts`` without
+    moving it. Weighting two inconsistent, anisotropic estimates would give a point near neither (a
+    robot beside ours, 0.7 m away, seen whole in the left view and as a sliver at the front view's edge
+    whose rays struck a wall 4 m away, was put 3.7 m ahead: duel-competitive test episode 28)."""
     by_id: dict[int, list[Detection]] = {}
     for det in detections:
         by_id.setdefault(int(det.extra["seg_id"]), []).append(det)
     fused = []
     for group in by_id.values():
         located = [d for d in group if d.floor_xy is not None]
-        others = [d for d in group if d.floor_xy is None]
-        if not located:
-            located, others = [max(group, key=_area)], [d for d in group if d is not max(group, key=_area)]
-        merged = fuse_views(located, distance=1e9)[0]
-        extra_parts = tuple((d.view, d.box) for d in others)
+        main = max(located or group, key=_area)
+        agreeing = [d for d in located if d is main or float(np.linalg.norm(d.floor_xy - main.floor_xy)) < distance]
+        merged = fuse_views(agreeing or [main], distance=1e9)[0]
+        extra_parts = tuple((d.view, d.box) for d in group if not any(d is a for a in agreeing or [main]))
         fused.append(replace(merged, extra={**merged.extra, "parts": merged.extra["parts"] + extra_parts}))
     return fused
 
