@@ -152,7 +152,8 @@ class PursuitProposer:
         # the view is checked up to the target's body, not its centre (its own returns are not walls)
         near_target = target + cfg.target_radius * ring
         clear = ~segments_blocked(candidates, near_target, walls, cfg.sight_clearance)
-        clear &= ~segments_blocked(np.zeros_like(candidates), candidates, walls, cfg.path_clearance)
+        seen = np.flatnonzero(clear)  # the path check only for candidates that see the target
+        clear[seen] = ~segments_blocked(np.zeros((len(seen), 2)), candidates[seen], walls, cfg.path_clearance)
         if not np.any(clear):
             return None
         cost = np.hypot(*candidates.T) + 0.5 * np.abs(radii - cfg.follow_distance)

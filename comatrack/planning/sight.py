@@ -38,6 +38,10 @@ def segments_blocked(starts: np.ndarray, ends: np.ndarray, walls: np.ndarray, cl
     """(K,) bool: whether the segment ``starts[k] -> ends[k]`` (K, 2) crosses a wall (S, 2, 2) or passes
     within ``clearance`` (m) of a wall segment's end points."""
     starts, ends = np.asarray(starts, float).reshape(-1, 2), np.asarray(ends, float).reshape(-1, 2)
+    if len(walls) and len(starts):  # a wall outside the segments' bounding box (plus clearance) meets none
+        low = np.minimum(starts, ends).min(axis=0) - clearance
+        high = np.maximum(starts, ends).max(axis=0) + clearance
+        walls = walls[np.all((walls.max(axis=1) >= low) & (walls.min(axis=1) <= high), axis=1)]
     if len(walls) == 0:
         return np.zeros(len(starts), dtype=bool)
     p, r = starts[:, None, :], (ends - starts)[:, None, :]  # (K, 1, 2)
@@ -49,9 +53,11 @@ def segments_blocked(starts: np.ndarray, ends: np.ndarray, walls: np.ndarray, cl
         u = (qp[..., 0] * r[..., 1] - qp[..., 1] * r[..., 0]) / cross
     crossing = (np.abs(cross) > 1e-12) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
     blocked = crossing.any(axis=1)
-    if clearance > 0:
-        ends_of_walls = walls.reshape(-1, 2)
-        blocked |= point_segment_distance(ends_of_walls, starts, ends).min(axis=1) < clearance
+    open_rows = np.flatnonzero(~blocked)
+    if clearance > 0 and len(open_rows):  # only segments no wall crosses; each shared end point once
+        ends_of_walls = np.unique(walls.reshape(-1, 2), axis=0)
+        near = point_segment_distance(ends_of_walls, starts[open_rows], ends[open_rows]).min(axis=1) < clearance
+        blocked[open_rows] = near
     return blocked
 
 
