@@ -256,6 +256,30 @@ def test_opponent_is_reported_after_opponent_n_init_hits(hits: int) -> None:
         KalmanMemoryConfig(opponent_n_init=0)
 
 
+@pytest.mark.parametrize("seed", (0, 1, 2, 3))
+def test_robot_tracks_use_the_opponent_process_noise(seed: int) -> None:
+    """Robot tracks run with ``opponent_process_noise`` (people keep ``process_noise``): with precise floor
+    points (lidar-refined, 3 cm) the belief of a robot that swerves sideways at 1.2 m/s stays nearer to it
+    than with the walkers' process noise."""
+    rng = np.random.default_rng(seed)
+    steps = 40
+    straight = line((0.5, -0.8), (1.2, 0.0), 20)
+    swerve = line(tuple(straight[-1] + np.array([1.2, 0.0]) * 0.1), (0.6, 1.0), steps - 20)
+    person = Walker(0, line((3.0, 0.0), (0.3, 0.0), steps), appearance(rng))
+    robot = Walker(50, np.vstack([straight, swerve]), appearance(rng), label="robot")
+    episode = render([person, robot], static_robot(steps), rng, target_id=0, noise=Noise(position_std=0.03))
+
+    def error_after_swerve(memory: KalmanMemory) -> float:
+        outputs = run_memory(memory, episode)
+        return float(np.mean([np.linalg.norm(outputs[t].opponent.position - robot.path[t]) for t in range(21, 29)]))
+
+    default = KalmanMemory()
+    np.testing.assert_allclose(default.robots.model.Q, 10 * default.people.model.Q)  # 3.0 against 0.3
+    assert error_after_swerve(default) < error_after_swerve(KalmanMemory(opponent_process_noise=0.3))
+    with pytest.raises(ValueError, match="opponent_process_noise"):
+        KalmanMemoryConfig(opponent_process_noise=0.0)
+
+
 def test_unseen_opponent_stops_and_is_dropped_while_the_target_coasts_on() -> None:
     """A robot that drives at 1 m/s and then stays undetected: its belief slows (``opponent_velocity_decay``)
     and disappears after ``opponent_max_age`` steps, while the hidden target keeps its lock for longer."""

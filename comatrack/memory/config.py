@@ -114,6 +114,10 @@ class KalmanMemoryConfig:
     belief the safety filter still keeps clear of the robot's lidar returns."""
     opponent_velocity_decay: float = 0.8
     """``coast_velocity_decay`` of robot tracks: an agent that turns and brakes, not a walker."""
+    opponent_process_noise: float = 3.0
+    """``process_noise`` of robot tracks (m^2/s^3). A robot accelerates, brakes and swerves harder than a
+    walker: at the walkers' 0.3 the opponent's belief lagged its detections (duel-competitive val, robots
+    within 1.5 m, oracle perception: error p50 / p90 0.054 / 0.153 m, at 3.0 0.033 / 0.109 m)."""
     opponent_n_init: int = 3
     """``n_init`` of robot tracks: consecutive hits before a robot is reported as the opponent belief (the
     safety filter keeps clear of the opponent only once it is reported)."""
@@ -146,7 +150,8 @@ class KalmanMemoryConfig:
 
     def __post_init__(self) -> None:
         _positive(self, "dt", "process_noise", "measurement_std", "initial_velocity_std", "gate_chi2",
-                  "appearance_gate", "reid_speed", "grounding_margin", "ambiguity_d2", "robust_d2")
+                  "appearance_gate", "reid_speed", "grounding_margin", "ambiguity_d2", "robust_d2",
+                  "opponent_process_noise")
         _non_negative(self, "min_measurement_std", "merge_distance", "grounding_tie_tol", "reid_appearance_gate",
                       "rescue_distance", "rescue_bearing", "rescue_range", "birth_density")
         _unit(self, "appearance_weight", "ambiguity_penalty", "reacquire_threshold")
@@ -164,10 +169,11 @@ class KalmanMemoryConfig:
 
     def for_robots(self) -> "KalmanMemoryConfig":
         """The config robot tracks run with: ``opponent_max_age`` for every robot track (the opponent's
-        too: it is not held like the locked target), ``opponent_velocity_decay`` while coasting and
-        ``opponent_n_init`` hits to confirm."""
+        too: it is not held like the locked target), ``opponent_velocity_decay`` while coasting,
+        ``opponent_n_init`` hits to confirm and ``opponent_process_noise``."""
         return replace(self, max_age=self.opponent_max_age, target_max_age=self.opponent_max_age,
-                       coast_velocity_decay=self.opponent_velocity_decay, n_init=self.opponent_n_init)
+                       coast_velocity_decay=self.opponent_velocity_decay, n_init=self.opponent_n_init,
+                       process_noise=self.opponent_process_noise)
 
 
 @dataclass(frozen=True)
