@@ -221,6 +221,30 @@ def test_standing_opponent_inside_the_margin_is_passed_not_braked_for(mpc: MPCSa
                   >= closer.radius + CFG.robot_radius - CFG.clearance_tolerance)  # nearer than contact: it moves off
 
 
+def test_squeezed_between_an_opponent_and_a_wall_it_falls_in_behind_instead_of_braking() -> None:
+    """Duel-competitive test episode 94, step 25: the opponent 0.8 m to the right drifts left toward a wall
+    corner 0.8 m to the left. Linearised at the proposal (beside the opponent) the QP is infeasible; from
+    the braking plan the SQP certifies a plan that drops behind the opponent and keeps clear of both."""
+    state = RobotState(np.array([0.94, 0.3, -0.12]))
+    proposal = np.array([[0.29, 0.09, -0.03], [0.58, 0.17, -0.06], [0.86, 0.26, -0.09], [1.15, 0.34, -0.12],
+                         [1.44, 0.43, -0.14]])
+    opponent = OpponentBelief(np.array([0.35, -0.72]), np.array([1.0, 0.38]), np.diag([9e-4, 1.2e-3, 0.01, 0.01]),
+                              True, 0)
+    side = np.column_stack([np.linspace(0.03, 0.6, 16), np.linspace(-0.57, -0.54, 16)])  # the opponent's flank
+    corner = np.column_stack([np.linspace(0.62, 0.41, 8), np.linspace(0.55, 0.8, 8)])
+    obstacles = Obstacles(opponent, np.vstack([side, corner]))
+    plain = MPCSafetyFilter(MPCConfig(brake_restart=False))
+    assert plain.certify(proposal, state, obstacles).source in ("brake", "previous")
+    mpc = MPCSafetyFilter(CFG)
+    plan = mpc.certify(proposal, state, obstacles)
+    assert plan.success and plan.source == "qp" and "restart" in mpc.last_info
+    assert np.min(opponent_clearance(plan.velocities, opponent, CFG)) >= -CFG.clearance_tolerance
+    dist = np.linalg.norm(plan.waypoints[:, None, :2] - corner[None], axis=-1)
+    assert np.all(dist >= ROBOT_RADIUS + CFG.margin - CFG.clearance_tolerance)
+    assert plan.waypoints[-1, 0] < opponent.position[0] + 5 * CFG.dt * opponent.velocity[0]  # behind it
+    assert plan.waypoints[-1, 0] > 0.2  # but still moving on
+
+
 def test_safe_plan_is_returned_unchanged(mpc: MPCSafetyFilter) -> None:
     rng = np.random.default_rng(5)
     for _ in range(20):

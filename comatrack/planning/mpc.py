@@ -136,6 +136,10 @@ class MPCConfig:
     warm_linearization: bool = True
     """Start the SQP at the previous certified plan (shifted by ``replan_dt``) when it tracks the proposal
     better than the proposal projected onto the bounds does (fewer iterations in closed loop)."""
+    brake_restart: bool = True
+    """When the SQP from the first point certifies nothing, run it again from the braking plan. Linearised
+    beside the opponent, its keep-out half-plane faces away from a wall on the other side and the QP is
+    infeasible, while a plan behind the opponent clears both (duel-competitive test episode 94)."""
     sqp_tolerance: float = 1e-2
     """Stop iterating when the iterate moves the velocities by less than this (max abs, m/s or rad/s)."""
     eps_abs: float = 1e-6
@@ -840,7 +844,21 @@ class MPCSafetyFilter:
                 info.update(status="proposal clear (QP optimum known, not solved)", cost=0.0, best_iteration=0,
                             clearance=float(np.min(clearance(plan.waypoints, steps, centres, radii), initial=np.inf)))
                 return plan, info
-        u_bar = self._first_linearization(call, (steps, centres, radii))
+        best = self._sqp(call, self._first_linearization(call, (steps, centres, radii)), steps, centres, radii, info)
+        if best is None and cfg.brake_restart:
+            first = dict(info)
+            best = self._sqp(call, brake_velocities(call.v0, cfg.horizon, cfg.dt, cfg.max_accel), steps, centres,
+                             radii, info)
+            info["restart"] = {k: first[k] for k in ("iterations", "status", "reason") if k in first}
+        if best is not None:
+            info.pop("reason", None)
+        return best, info
+
+    def _sqp(self, call: _CallData, u_bar: np.ndarray, steps: np.ndarray, centres: np.ndarray, radii: np.ndarray,
+             info: dict) -> CertifiedPlan | None:
+        """The certified iterate of least tracking cost of an SQP run from the linearisation point ``u_bar``
+        (H, 3), or ``None``; ``info`` gets the iterations, OSQP status, solve time and cost."""
+        cfg = self.config
         before = None
         best: CertifiedPlan | None = None
         best_cost = np.inf
@@ -875,9 +893,7 @@ class MPCSafetyFilter:
             if before is not None and np.max(np.abs(u - before)) <= cfg.sqp_tolerance:
                 break  # a 2-cycle (the anchors switch back and forth): the best of the two is kept
             before, u_bar = lin.u_bar, (u if certified else 0.5 * (lin.u_bar + u))
-        if best is not None:
-            info.pop("reason", None)
-        return best, info
+        return best
 
     def _clear_proposal(self, call: _CallData, steps: np.ndarray, centres: np.ndarray,
                         radii: np.ndarray) -> CertifiedPlan | None:
