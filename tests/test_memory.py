@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -292,13 +293,14 @@ def test_unseen_opponent_stops_and_is_dropped_while_the_target_coasts_on() -> No
     robot.visible = np.ones(steps, dtype=bool)
     robot.visible[15:] = False
     episode = render([person, robot], static_robot(steps), rng, target_id=0)
-    config = KalmanMemoryConfig(opponent_max_age=10, opponent_velocity_decay=0.8)
+    # the walkers' process noise: with the default robot value the velocity follows this stream's 8 cm floor
+    # noise more (the lidar-refined robot points in the simulator are about 4 cm), which this test is not about
+    config = KalmanMemoryConfig(opponent_max_age=10, opponent_velocity_decay=0.8, opponent_process_noise=0.3)
     outputs = run_memory(KalmanMemory(config), episode)
     last_seen = outputs[14].opponent.position
     coasted = outputs[14 + 10].opponent
     assert coasted is not None and coasted.steps_since_seen == 10
-    walker_like = run_memory(KalmanMemory(KalmanMemoryConfig(opponent_max_age=10, opponent_velocity_decay=0.99)),
-                             episode)[14 + 10].opponent
+    walker_like = run_memory(KalmanMemory(replace(config, opponent_velocity_decay=0.99)), episode)[14 + 10].opponent
     # decaying by 0.8 a step the coast covers about 0.4 s of the last velocity, not 10 steps' 1 m
     assert np.linalg.norm(coasted.position - last_seen) < 0.6 < np.linalg.norm(walker_like.position - last_seen)
     assert all(o.opponent is None for o in outputs[14 + 11:])
