@@ -261,7 +261,7 @@ def test_opponent_is_reported_after_opponent_n_init_hits(hits: int) -> None:
 def test_robot_tracks_use_the_opponent_process_noise(seed: int) -> None:
     """Robot tracks run with ``opponent_process_noise`` (people keep ``process_noise``): with precise floor
     points (lidar-refined, 3 cm) the belief of a robot that swerves sideways at 1.2 m/s stays nearer to it
-    than with the walkers' process noise."""
+    at 3.0 than at the walkers' 0.3 (the default)."""
     rng = np.random.default_rng(seed)
     steps = 40
     straight = line((0.5, -0.8), (1.2, 0.0), 20)
@@ -274,9 +274,10 @@ def test_robot_tracks_use_the_opponent_process_noise(seed: int) -> None:
         outputs = run_memory(memory, episode)
         return float(np.mean([np.linalg.norm(outputs[t].opponent.position - robot.path[t]) for t in range(21, 29)]))
 
-    default = KalmanMemory()
-    np.testing.assert_allclose(default.robots.model.Q, 10 * default.people.model.Q)  # 3.0 against 0.3
-    assert error_after_swerve(default) < error_after_swerve(KalmanMemory(opponent_process_noise=0.3))
+    agile = KalmanMemory(opponent_process_noise=3.0)
+    np.testing.assert_allclose(agile.robots.model.Q, 10 * agile.people.model.Q)
+    np.testing.assert_allclose(KalmanMemory().robots.model.Q, KalmanMemory().people.model.Q)
+    assert error_after_swerve(agile) < error_after_swerve(KalmanMemory())
     with pytest.raises(ValueError, match="opponent_process_noise"):
         KalmanMemoryConfig(opponent_process_noise=0.0)
 

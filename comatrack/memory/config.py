@@ -114,10 +114,12 @@ class KalmanMemoryConfig:
     belief the safety filter still keeps clear of the robot's lidar returns."""
     opponent_velocity_decay: float = 0.8
     """``coast_velocity_decay`` of robot tracks: an agent that turns and brakes, not a walker."""
-    opponent_process_noise: float = 3.0
-    """``process_noise`` of robot tracks (m^2/s^3). A robot accelerates, brakes and swerves harder than a
-    walker: at the walkers' 0.3 the opponent's belief lagged its detections (duel-competitive val, robots
-    within 1.5 m, oracle perception: error p50 / p90 0.054 / 0.153 m, at 3.0 0.033 / 0.109 m)."""
+    opponent_process_noise: float = 0.3
+    """``process_noise`` of robot tracks (m^2/s^3). At 3.0 the opponent's belief lags its detections less
+    (duel-competitive val, robots within 1.5 m, oracle perception: error p50 / p90 0.054 / 0.153 m at 0.3,
+    0.033 / 0.109 m at 3.0) and duel-competitive contact fell (test: oracle 7 -> 0, learned 4 -> 1), but
+    learned duel-random SR fell from 86 to 75 and duel-static from 80 to 75, so the default is the
+    walkers' value."""
     opponent_n_init: int = 3
     """``n_init`` of robot tracks: consecutive hits before a robot is reported as the opponent belief (the
     safety filter keeps clear of the opponent only once it is reported)."""
