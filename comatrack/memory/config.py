@@ -117,8 +117,8 @@ class KalmanMemoryConfig:
     opponent_process_noise: float = 0.3
     """``process_noise`` of robot tracks (m^2/s^3). At 3.0 the opponent's belief lags its detections less
     (duel-competitive val, robots within 1.5 m, oracle perception: error p50 / p90 0.054 / 0.153 m at 0.3,
-    0.033 / 0.109 m at 3.0) and duel-competitive contact fell (test: oracle 7 -> 0, learned 4 -> 1), but
-    learned duel-random SR fell from 86 to 75 and duel-static from 80 to 75, so the default is the
+    0.033 / 0.109 m at 3.0) and duel-competitive robot contact fell (test: oracle 7 -> 0, learned 4 -> 1),
+    but learned SR fell on duel-random (86 -> 75) and duel-static (80 -> 75), so the default is the
     walkers' value."""
     opponent_n_init: int = 3
     """``n_init`` of robot tracks: consecutive hits before a robot is reported as the opponent belief (the

@@ -147,9 +147,10 @@ def _fuse_by_id(detections: list[Detection], distance: float) -> list[Detection]
     for group in by_id.values():
         located = [d for d in group if d.floor_xy is not None]
         main = max(located or group, key=_area)
-        agreeing = [d for d in located if d is main or float(np.linalg.norm(d.floor_xy - main.floor_xy)) < distance]
-        merged = fuse_views(agreeing or [main], distance=1e9)[0]
-        extra_parts = tuple((d.view, d.box) for d in group if not any(d is a for a in agreeing or [main]))
+        kept = [d for d in located
+                if d is main or float(np.linalg.norm(d.floor_xy - main.floor_xy)) < distance] or [main]
+        merged = fuse_views(kept, distance=1e9)[0]
+        extra_parts = tuple((d.view, d.box) for d in group if not any(d is k for k in kept))
         fused.append(replace(merged, extra={**merged.extra, "parts": merged.extra["parts"] + extra_parts}))
     return fused
 

@@ -41,10 +41,12 @@ proposal whose whole path clears every radius by ``backoff`` is the QP's unique 
 without a solve (``skip_clear_qp``). Per call the QP's numbers (the Jacobians ``A_k, B_k``, offsets and
 keep-out rows, on the fixed sparsity pattern) come from one casadi Function of those symbols, evaluated
 in place on numpy buffers. The QP is solved in two OSQP stages (``eps_first``, then ``eps_abs`` only when
-the first answer is not yet a KKT point to ``eps_abs``). With no certified iterate, the fallback chain
-runs: the previous certified plan shifted by one control step if it is still clear of the current
-obstacles and reachable from the current velocity, else a brake at the acceleration limits; both with
-``success=False``. ``certify`` never raises.
+the first answer is not yet a KKT point to ``eps_abs``). When that SQP certifies nothing it runs once more
+from the braking plan (``brake_restart``): the keep-out half-planes of an opponent linearised beside it
+and of a wall on the other side can exclude each other where a plan behind the opponent clears both.
+With still no certified iterate, the fallback chain runs: the previous certified plan shifted by one
+control step if it is still clear of the current obstacles and reachable from the current velocity, else a
+brake at the acceleration limits; both with ``success=False``. ``certify`` never raises.
 """
 
 from __future__ import annotations
