@@ -153,7 +153,8 @@ class LidarRefiner:
         """The surface (N,) bool extended outward in bearing, one neighbouring ray at a time on alternate
         sides, while each new return lies within ``cluster_gap`` in range of the last one on its side and
         the whole stays within ``cluster_extent`` end to end."""
-        order = np.argsort(wrap_angle(angles - _mean_bearing(angles[surface])), kind="stable")  # rays by bearing about the surface
+        # rays in order of bearing about the surface
+        order = np.argsort(wrap_angle(angles - _mean_bearing(angles[surface])), kind="stable")
         inside = np.flatnonzero(surface[order])
         ends = [int(inside[0]), int(inside[-1])]
         points = ranges[:, None] * np.column_stack([np.cos(angles), np.sin(angles)])
