@@ -125,6 +125,71 @@ def test_lost_lock_is_reacquired_on_a_newcomer_not_on_someone_tracked_all_along(
     assert all(i == 0 for i in lock_matched_ids(episode, outputs)[30:])
 
 
+# -- a target that comes back off its coasting prediction --------------------------------------------------
+def turned_while_hidden_episode(seed: int, steps: int = 50, comeback: tuple[float, float] = (1.8, -0.5)) -> Episode:
+    """The target (first in view) walks left at 0.5 m/s and is hidden from step 10 to 24; meanwhile it turned,
+    and it comes back at step 25 ``comeback`` (m) from where it was last seen, about 2 m off its coasting
+    prediction, and stands there. A clone stands 0.8 m from the last-seen point, seen all along."""
+    rng = np.random.default_rng(seed)
+    look = appearance(rng)
+    path = line((3.0, 0.0), (0.0, 0.5), steps)
+    path[10:] = path[9]
+    path[25:] = path[9] + np.asarray(comeback)
+    target = Walker(0, path, look)
+    target.visible = (np.arange(steps) < 10) | (np.arange(steps) >= 25)
+    clone = Walker(1, line((3.5, -0.2), (0.0, 0.0), steps), look)
+    return render([target, clone], static_robot(steps), rng, target_id=0, noise=QUIET)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_a_target_back_off_its_prediction_takes_the_lock_before_the_stale_track_is_deleted(seed: int) -> None:
+    """The target's return starts a new track (too far from the coasting prediction to match it). Once the lock
+    has been unseen ``release_unseen`` steps, it moves to that newcomer, not to the nearer clone seen all along;
+    with the release off, the lock stays on the stale prediction."""
+    episode = turned_while_hidden_episode(seed)
+    on = run_memory(KalmanMemory(release_unseen=20), episode, selection="first_in_view")
+    matched = lock_matched_ids(episode, on)
+    assert matched[:10] == [0] * 10
+    assert all(i == 0 for i in matched[30:])
+    assert np.linalg.norm(on[-1].target.position - episode.target_xy[-1]) < 0.3
+    off = run_memory(KalmanMemory(release_unseen=0), episode, selection="first_in_view")
+    assert all(o.target is not None and not o.target.visible for o in off[30:])
+    assert np.linalg.norm(off[-1].target.position - episode.target_xy[-1]) > 1.5
+
+
+@pytest.mark.parametrize("seed", SEEDS[:2])
+def test_a_newcomer_beyond_walking_reach_does_not_take_the_lock(seed: int) -> None:
+    """Someone who appears 6 m from where the target was last seen, 1.5 s after it vanished, cannot be it
+    (walking reach 2.25 m at ``reid_speed`` 1.5 m/s, plus ``release_margin``): the lock keeps coasting; with
+    an unbounded walking speed it would move."""
+    episode = turned_while_hidden_episode(seed, steps=60, comeback=(5.0, -3.3))
+    outputs = run_memory(KalmanMemory(release_unseen=20), episode, selection="first_in_view")
+    assert all(o.target is not None and not o.target.visible for o in outputs[12:])
+    fast = run_memory(KalmanMemory(release_unseen=20, reid_speed=100.0), episode, selection="first_in_view")
+    assert fast[-1].target.visible
+
+
+def test_a_track_matched_after_a_long_coast_counts_as_resumed() -> None:
+    """``resumed_step`` moves to a match after more than ``resume_gap`` unseen steps, not after a short gap."""
+    from comatrack.contract import Detection
+    from comatrack.memory.track import MotionModel, Track
+
+    cfg = KalmanMemoryConfig(resume_gap=3)
+    det = Detection(view="front", box=np.array([0.0, 0.0, 1.0, 1.0]), score=0.9, label="person",
+                    floor_xy=np.array([2.0, 0.0]))
+    track = Track(0, "person", np.array([2.0, 0.0]), np.eye(2) * 0.01, MotionModel.from_config(cfg), cfg, det, 0.0, 0)
+    for step in (1, 2, 3):  # two unseen steps, then a match
+        track.predict()
+        if step == 3:
+            track.update(np.array([2.0, 0.0]), np.eye(2) * 0.01, det, 0.0, step, 0.0, None)
+    assert track.resumed_step == 0
+    for step in range(4, 9):  # four unseen steps, then a match
+        track.predict()
+        if step == 8:
+            track.update(np.array([2.0, 0.0]), np.eye(2) * 0.01, det, 0.0, step, 0.0, None)
+    assert track.resumed_step == 8
+
+
 # -- a held pair of clones next to the target ---------------------------------------------------------------
 def held_pair_episode(seed: int, steps: int = 30) -> Episode:
     """The target stands at (2.4, 0). Two clones walk into one spot 0.72 m from it, (3.0, 0.4), at step 10,
@@ -206,7 +271,8 @@ def test_episodes_round_trip_through_npz_and_relabel(tmp_path) -> None:
 
 
 @pytest.mark.parametrize("field,value", [("birth_density", -0.1), ("rescue_distance", -0.5), ("robust_d2", 0.0), ("cascade", 1),
-                                         ("rescue_max_unseen", 0)])
+                                         ("rescue_max_unseen", 0),
+                                         ("resume_gap", -1), ("release_unseen", 1.5)])
 def test_invalid_new_parameters_raise(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):
         KalmanMemoryConfig(**{field: value})

@@ -149,19 +149,31 @@ class KalmanMemoryConfig:
     seen (someone tracked while the target was seen cannot be it); until one appears there is no lock."""
     reacquire_threshold: float = 0.35
     """Identity confidence under which the lock may be re-acquired."""
+    resume_gap: int = 10
+    """A track matched again after coasting more than this many steps counts as a newcomer from then on, like
+    a track born then (for re-acquiring a generic lock): its detections may be someone else's."""
+    release_unseen: int = 20
+    """Generic instruction: once the locked track has been unseen this many steps, the lock moves to a visible
+    confirmed newcomer (born or resumed after the target was last seen) that began within walking reach of
+    where the target was last seen (``reid_speed`` times the time between, plus ``release_margin``), instead
+    of holding a coasting prediction until ``target_max_age`` (0: only then). A target that comes back off
+    its prediction (it turned while hidden) starts a new track; without this the lock stayed on the stale
+    one."""
+    release_margin: float = 0.3
+    """Floor-point error (m) allowed on top of the walking reach of ``release_unseen``."""
 
     def __post_init__(self) -> None:
         _positive(self, "dt", "process_noise", "measurement_std", "initial_velocity_std", "gate_chi2",
                   "appearance_gate", "reid_speed", "grounding_margin", "ambiguity_d2", "robust_d2",
                   "opponent_process_noise")
         _non_negative(self, "min_measurement_std", "merge_distance", "grounding_tie_tol", "reid_appearance_gate",
-                      "rescue_distance", "rescue_bearing", "rescue_range", "birth_density")
+                      "rescue_distance", "rescue_bearing", "rescue_range", "birth_density", "release_margin")
         _unit(self, "appearance_weight", "ambiguity_penalty", "reacquire_threshold")
         _unit(self, "coast_velocity_decay", "opponent_velocity_decay", "grounding_rate", "confidence_rate",
               "coast_confidence_decay", open_low=True)
         _integers(self, "gallery_size", "n_init", "max_age", "target_max_age", "opponent_max_age", "window",
                   "opponent_n_init")
-        _integers(self, "ambiguity_hold", "lock_settle", minimum=0)
+        _integers(self, "ambiguity_hold", "lock_settle", "resume_gap", "release_unseen", minimum=0)
         _integers(self, "ambiguity_max_unseen", "rescue_max_unseen")
         for name in ("generic_appearance", "cascade", "reacquire_newcomers_only"):
             if not isinstance(getattr(self, name), bool):

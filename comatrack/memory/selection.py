@@ -17,7 +17,10 @@ by ``coast_confidence_decay``. Under ``reacquire_threshold`` the lock is re-acqu
 visible track whose grounding EMA beats the lock's by ``grounding_margin``; in either mode, when the locked
 track is deleted, by the best grounded visible track (described) or (generic) the visible track born after the
 target was last seen that is nearest the last belief (with ``reacquire_newcomers_only=False``, any visible
-track, newcomers first).
+track, newcomers first). A newcomer is a track born, or matched again after coasting more than ``resume_gap``
+steps, after the target was last seen. Under a generic instruction the lock does not wait for the deletion:
+once the locked track has been unseen ``release_unseen`` steps, it moves to a visible newcomer that began
+within walking reach (``reid_speed``, plus ``release_margin``) of where the target was last seen.
 """
 
 from __future__ import annotations
@@ -81,6 +84,8 @@ class TargetSelector:
             self._update_confidence(lock, visible, rival_d2, informative)
             if self.described and self.confidence < cfg.reacquire_threshold:
                 lock = self._maybe_switch(lock, visible)
+            elif not self.described and cfg.release_unseen and lock.time_since_update >= cfg.release_unseen:
+                lock = self._release(lock, visible)
         if lock is not None:
             self.last_xy = lock.x[:2].copy()
             self.last_seen_step = lock.last_seen_step
@@ -100,11 +105,11 @@ class TargetSelector:
             # a person tracked since before the target was last seen is someone else: prefer tracks born
             # after that (the target come back), then the nearest to the last belief
             seen = self.last_seen_step if self.last_seen_step is not None else -1
-            newcomers = [t for t in visible if t.born_step > seen]
+            newcomers = [t for t in visible if t.resumed_step > seen]
             if self.cfg.reacquire_newcomers_only and not newcomers:
                 self.lock_id = None
                 return None
-            ranked = sorted(visible, key=lambda t: (t.born_step <= seen, float(np.linalg.norm(t.x[:2] - self.last_xy))))
+            ranked = sorted(visible, key=lambda t: (t.resumed_step <= seen, float(np.linalg.norm(t.x[:2] - self.last_xy))))
             confidence = 0.5 * self.cfg.reacquire_threshold
         else:
             ranked = sorted(visible, key=lambda t: bearing(t.detection.floor_xy))
@@ -128,6 +133,27 @@ class TargetSelector:
             return lock
         self.lock_id = best.id
         self.last_xy = None
+        return best
+
+    def _release(self, lock: Track, visible: list[Track]) -> Track:
+        """Generic instruction, the locked track long unseen: move the lock to the confirmed visible newcomer
+        that began (was born or resumed) within walking reach of where the target was last seen, in the time
+        since then, the nearest such start first; else keep the lock."""
+        cfg = self.cfg
+        seen = lock.last_seen_step
+        candidates = []
+        for t in visible:
+            if t.id == lock.id or not t.is_confirmed or t.resumed_step <= seen:
+                continue
+            start = float(np.linalg.norm(t.resumed_xy - lock.last_xy))
+            if start <= cfg.reid_speed * (t.resumed_step - seen) * cfg.dt + cfg.release_margin:
+                candidates.append((start, t))
+        if not candidates:
+            return lock
+        best = min(candidates, key=lambda item: item[0])[1]
+        self.lock_id = best.id
+        self.switches += 1
+        self.confidence = 0.25 * cfg.reacquire_threshold
         return best
 
     def _maybe_switch(self, lock: Track, visible: list[Track]) -> Track:

@@ -84,6 +84,11 @@ class Track:
         self.time_since_update = 0
         self.born_step = step
         self.last_seen_step = step
+        self.resumed_step = step
+        """Step at which the track's current run of matches began: its birth, or a match after coasting more
+        than ``resume_gap`` steps (a long-unseen track's new detections may be someone else's)."""
+        self.resumed_xy = np.array(z[:2], dtype=float)
+        """Odometry-frame floor point (2,) of the match at ``resumed_step``."""
         self.last_xy = np.array(z[:2], dtype=float)
         """Odometry-frame floor point (2,) of the last matched detection."""
         self.birth_xy = np.asarray(detection.floor_xy, dtype=float).copy()
@@ -155,6 +160,9 @@ class Track:
     def update(self, z: np.ndarray, R: np.ndarray, detection: Detection, grounding: float, step: int,
                d2: float, app: float | None, add_appearance: bool = True) -> None:
         """Correct with a matched floor point z (2,) of covariance R (2, 2) (odometry frame)."""
+        if self.time_since_update > self.cfg.resume_gap:
+            self.resumed_step = step
+            self.resumed_xy = np.array(z[:2], dtype=float)
         self.kf.update(z, R=R)
         self.hits += 1
         self.time_since_update = 0
