@@ -145,8 +145,9 @@ class KalmanMemoryConfig:
     ambiguity_penalty: float = 0.15
     """Largest per-step loss of confidence when a look-alike lies inside the target's gate."""
     reacquire_newcomers_only: bool = True
-    """Generic instruction, the locked track deleted: re-acquire only a track born after the target was last
-    seen (someone tracked while the target was seen cannot be it); until one appears there is no lock."""
+    """Generic instruction, the locked track deleted: re-acquire only a newcomer, a track born (or resumed, see
+    ``resume_gap``) after the target was last seen (someone tracked while the target was seen cannot be it);
+    until one appears there is no lock."""
     reacquire_threshold: float = 0.35
     """Identity confidence under which the lock may be re-acquired."""
     resume_gap: int = 10

@@ -9,18 +9,18 @@ The lock is made once and kept:
 * ``auto``: first-in-view until some step's grounder scores differ (spread > ``grounding_tie_tol``), grounding
   from then on for the rest of the episode.
 
-Identity confidence c in [0, 1] (a heuristic, not a probability) follows per-step evidence with an EMA:
-a match pulls c toward q_motion * q_appearance * q_grounding (each in [0, 1]: 1 for a perfect match, 0.5 at
-a gate edge; q_grounding < 1 when another detection out-scores the target's by up to ``grounding_margin``);
-a look-alike inside the target's gate costs up to ``ambiguity_penalty`` per step; an unseen step multiplies c
-by ``coast_confidence_decay``. Under ``reacquire_threshold`` the lock is re-acquired: with grounding, by a
+Identity confidence c in [0, 1] (a heuristic, not a probability) follows per-step evidence with an EMA: a
+match pulls c toward q_motion * q_appearance * q_grounding (each in [0, 1]: 1 for a perfect match, 0.5 at a
+gate edge; q_grounding < 1 when another detection out-scores the target's by up to ``grounding_margin``); a
+look-alike inside the target's gate costs up to ``ambiguity_penalty`` per step; an unseen step multiplies c by
+``coast_confidence_decay``. Under ``reacquire_threshold`` the lock is re-acquired: with grounding, by a
 visible track whose grounding EMA beats the lock's by ``grounding_margin``; in either mode, when the locked
-track is deleted, by the best grounded visible track (described) or (generic) the visible track born after the
-target was last seen that is nearest the last belief (with ``reacquire_newcomers_only=False``, any visible
-track, newcomers first). A newcomer is a track born, or matched again after coasting more than ``resume_gap``
-steps, after the target was last seen. Under a generic instruction the lock does not wait for the deletion:
-once the locked track has been unseen ``release_unseen`` steps, it moves to a visible newcomer that began
-within walking reach (``reid_speed``, plus ``release_margin``) of where the target was last seen.
+track is deleted, by the best grounded visible track (described) or (generic) the visible newcomer nearest the
+last belief (with ``reacquire_newcomers_only=False``, any visible track, newcomers first). A newcomer is a
+track born, or matched again after coasting more than ``resume_gap`` steps, after the target was last seen.
+Under a generic instruction the lock does not wait for the deletion: once the locked track has been unseen
+``release_unseen`` steps, it moves to a visible newcomer that began within walking reach (``reid_speed``, plus
+``release_margin``) of where the target was last seen.
 """
 
 from __future__ import annotations
@@ -102,14 +102,15 @@ class TargetSelector:
             margin = (ranked[0].last_grounding - ranked[1].last_grounding) if len(ranked) > 1 else self.cfg.grounding_margin
             confidence = 0.5 + 0.5 * (1.0 - math.exp(-max(margin, 0.0) / self.cfg.grounding_margin))
         elif lost:
-            # a person tracked since before the target was last seen is someone else: prefer tracks born
-            # after that (the target come back), then the nearest to the last belief
+            # a person tracked since before the target was last seen is someone else: prefer newcomers
+            # (tracks born or resumed after that: the target come back), then the nearest to the last belief
             seen = self.last_seen_step if self.last_seen_step is not None else -1
             newcomers = [t for t in visible if t.resumed_step > seen]
             if self.cfg.reacquire_newcomers_only and not newcomers:
                 self.lock_id = None
                 return None
-            ranked = sorted(visible, key=lambda t: (t.resumed_step <= seen, float(np.linalg.norm(t.x[:2] - self.last_xy))))
+            ranked = sorted(visible, key=lambda t: (t.resumed_step <= seen,
+                                                    float(np.linalg.norm(t.x[:2] - self.last_xy))))
             confidence = 0.5 * self.cfg.reacquire_threshold
         else:
             ranked = sorted(visible, key=lambda t: bearing(t.detection.floor_xy))
