@@ -1,7 +1,8 @@
 """Failure modes of identity under look-alike clones (the AT suite), each on a synthetic stream with known
 ground truth: a thrown floor point taken by a long-coasting track, a coasting target taken by a clone that
-appears at the edge of its broad gate, re-acquisition onto someone tracked all along, an assignment forced
-to pair every track, one outlier dragging a track, and a held pair of clones freezing the target. Where the
+appears at the edge of its broad gate, re-acquisition onto someone tracked all along, a lock held on a stale
+track after the target came back as a new one, an assignment forced to pair every track, one outlier dragging
+a track, and a held pair of clones freezing the target. Where the
 fix has a switch, the test also runs the memory with it turned off, so it shows the failure it guards
 against."""
 
