@@ -105,11 +105,11 @@ class TargetSelector:
             # a person tracked since before the target was last seen is someone else: prefer newcomers
             # (tracks born or resumed after that: the target come back), then the nearest to the last belief
             seen = self.last_seen_step if self.last_seen_step is not None else -1
-            newcomers = [t for t in visible if t.resumed_step > seen]
+            newcomers = [t for t in visible if t.is_newcomer(seen)]
             if self.cfg.reacquire_newcomers_only and not newcomers:
                 self.lock_id = None
                 return None
-            ranked = sorted(visible, key=lambda t: (t.resumed_step <= seen,
+            ranked = sorted(visible, key=lambda t: (not t.is_newcomer(seen),
                                                     float(np.linalg.norm(t.x[:2] - self.last_xy))))
             confidence = 0.5 * self.cfg.reacquire_threshold
         else:
@@ -144,7 +144,7 @@ class TargetSelector:
         seen = lock.last_seen_step
         candidates = []
         for t in visible:
-            if t.id == lock.id or not t.is_confirmed or t.resumed_step <= seen:
+            if t.id == lock.id or not t.is_confirmed or not t.is_newcomer(seen):
                 continue
             start = float(np.linalg.norm(t.resumed_xy - lock.last_xy))
             if start <= cfg.reid_speed * (t.resumed_step - seen) * cfg.dt + cfg.release_margin:

@@ -129,6 +129,11 @@ class Track:
     def visible(self) -> bool:
         return self.time_since_update == 0
 
+    def is_newcomer(self, step: int) -> bool:
+        """Whether the track's current run of matches began after ``step`` (born or resumed since): it cannot
+        be someone seen at ``step`` on another track."""
+        return self.resumed_step > step
+
     # -- appearance --------------------------------------------------------------------------------------
     @property
     def gallery(self) -> np.ndarray:
