@@ -10,7 +10,7 @@ import pytest
 
 from comatrack.contract import Detection, MemoryOutput, TargetMemory
 from comatrack.memory import KalmanMemory, KalmanMemoryConfig, NoneMemory, NoneMemoryConfig
-from comatrack.memory.evaluation import evaluate, run_memory
+from comatrack.memory.evaluation import Episode, evaluate, run_memory
 from comatrack.memory.synthetic import Noise, Walker, appearance, line, render, static_robot
 from comatrack.registry import build, names
 
@@ -105,7 +105,11 @@ def test_identical_people_crossing_do_not_switch(seed: int, occlude: bool) -> No
 def test_lookalike_from_wrong_side_not_taken(seed: int, selection: str) -> None:
     """The target walks right (-y) behind a wall; 0.5 s later an identical person (same look, same grounder
     score) steps out on the side the target came from, walking the other way. The lock must not jump to it,
-    and must pick the target up again when it comes out on the far side."""
+    and must pick the target up again when it comes out on the far side. Under a described instruction the
+    lock trusts the grounder over motion once the target has been unseen ``grounded_release_unseen`` steps
+    (someone who matches the description as well as the target then takes it: see
+    ``test_described_target_back_on_a_new_track_takes_the_lock``), so that variant tests motion alone, with
+    that release off."""
     rng = np.random.default_rng(seed)
     steps = 60
     look = appearance(rng)
@@ -116,7 +120,8 @@ def test_lookalike_from_wrong_side_not_taken(seed: int, selection: str) -> None:
     clone.visible = np.zeros(steps, dtype=bool)
     clone.visible[30:] = True
     episode = render([target, clone], static_robot(steps), rng, target_id=0)
-    outputs = run_memory(KalmanMemory(), episode, selection=selection)
+    memory = KalmanMemory() if selection == "first_in_view" else KalmanMemory(grounded_release_unseen=0)
+    outputs = run_memory(memory, episode, selection=selection)
     metrics = evaluate(episode, outputs)
     assert metrics.id_switches == 0 and metrics.correct_fraction == 1.0
     ids = target_ids(outputs)
@@ -219,6 +224,46 @@ def test_low_confidence_lock_is_reacquired() -> None:
     assert 10 < switch < 30                                   # not at once: the lock is kept a while
     assert conf[switch - 1] < 0.5 < conf[9]                   # confidence fell before the switch
     assert all(s == 0 for s in metrics.selected[switch:])
+
+
+def target_back_on_a_new_track(seed: int, steps: int = 60, newcomer_grounding: float = 0.9) -> Episode:
+    """Described instruction: the target (grounding 0.9) walks left, is hidden from step 10 to 24 and comes
+    back at step 25 1.9 m from where it was last seen, seen from another side (a new appearance, so re-id
+    by appearance fails); a distractor (grounding 0.3) stands 1 m away all along. The returning person's
+    grounder score is ``newcomer_grounding``."""
+    rng = np.random.default_rng(seed)
+    path = line((3.0, 0.0), (0.0, 0.5), steps)
+    path[10:] = path[9] + np.array([1.8, -0.5])
+    before = Walker(0, path, appearance(rng), grounding=0.9)
+    before.visible = np.arange(steps) < 10
+    after = Walker(0, path, appearance(rng), grounding=newcomer_grounding)
+    after.visible = np.arange(steps) >= 25
+    distractor = Walker(1, line((3.5, -0.6), (0.0, 0.0), steps), appearance(rng), grounding=0.3)
+    return render([before, after, distractor], static_robot(steps), rng, target_id=0,
+                  noise=Noise(position_std=0.05, grounding_std=0.02))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_described_target_back_on_a_new_track_takes_the_lock(seed: int) -> None:
+    """The returning target starts a new track whose grounding matches the stale lock's, so the
+    confidence-based switch (a margin over the lock) never fires; ``grounded_release_unseen`` moves the
+    lock to it once the lock has been unseen that long. Off, the lock coasts on the stale prediction."""
+    episode = target_back_on_a_new_track(seed)
+    on = run_memory(KalmanMemory(), episode, selection="grounding")
+    metrics = evaluate(episode, on)
+    assert metrics.selected[:10] == (0,) * 10
+    assert all(o.target.visible for o in on[30:]) and set(metrics.selected[30:]) == {0}
+    assert np.linalg.norm(on[-1].target.position - episode.target_xy[-1]) < 0.3
+    off = run_memory(KalmanMemory(grounded_release_unseen=0), episode, selection="grounding")
+    assert all(o.target is not None and not o.target.visible for o in off[30:])
+
+
+def test_a_poorly_grounded_newcomer_does_not_take_a_described_lock() -> None:
+    """The person who appears where the target vanished scores like the distractor (0.3): not the described
+    target, so the lock keeps coasting."""
+    episode = target_back_on_a_new_track(0, newcomer_grounding=0.3)
+    outputs = run_memory(KalmanMemory(), episode, selection="grounding")
+    assert all(o.target is not None and not o.target.visible for o in outputs[12:])
 
 
 # -- opponent ---------------------------------------------------------------------------------------------

@@ -162,6 +162,13 @@ class KalmanMemoryConfig:
     one."""
     release_margin: float = 0.3
     """Floor-point error (m) allowed on top of the walking reach of ``release_unseen``."""
+    grounded_release_unseen: int = 10
+    """Described instruction: once the locked track has been unseen this many steps, the lock moves to the
+    best-grounded visible confirmed newcomer (born or resumed since the target was last seen) whose grounding
+    EMA is within ``grounding_margin`` of the lock's and beats every other visible track's by it (0: only the
+    confidence-based switch and the deletion re-acquire). The target back on a new track scores like the
+    stale lock, so the confidence-based switch, which needs a margin over the lock, never took it (DT val,
+    ``learned``: the lock coasted 50 steps while the target, detected behind the robot, scored 0.95)."""
 
     def __post_init__(self) -> None:
         _positive(self, "dt", "process_noise", "measurement_std", "initial_velocity_std", "gate_chi2",
@@ -174,7 +181,8 @@ class KalmanMemoryConfig:
               "coast_confidence_decay", open_low=True)
         _integers(self, "gallery_size", "n_init", "max_age", "target_max_age", "opponent_max_age", "window",
                   "opponent_n_init")
-        _integers(self, "ambiguity_hold", "lock_settle", "resume_gap", "release_unseen", minimum=0)
+        _integers(self, "ambiguity_hold", "lock_settle", "resume_gap", "release_unseen", "grounded_release_unseen",
+                  minimum=0)
         _integers(self, "ambiguity_max_unseen", "rescue_max_unseen")
         for name in ("generic_appearance", "cascade", "reacquire_newcomers_only"):
             if not isinstance(getattr(self, name), bool):

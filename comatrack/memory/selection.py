@@ -18,9 +18,11 @@ visible track whose grounding EMA beats the lock's by ``grounding_margin``; in e
 track is deleted, by the best grounded visible track (described) or (generic) the visible newcomer nearest the
 last belief (with ``reacquire_newcomers_only=False``, any visible track, newcomers first). A newcomer is a
 track born, or matched again after coasting more than ``resume_gap`` steps, after the target was last seen.
-Under a generic instruction the lock does not wait for the deletion: once the locked track has been unseen
-``release_unseen`` steps, it moves to a visible newcomer that began within walking reach (``reid_speed``, plus
-``release_margin``) of where the target was last seen.
+Neither kind of lock waits for the deletion. Generic: once the locked track has been unseen ``release_unseen``
+steps, it moves to a visible newcomer that began within walking reach (``reid_speed``, plus ``release_margin``)
+of where the target was last seen. Described: once it has been unseen ``grounded_release_unseen`` steps, it
+moves to the best-grounded visible newcomer if that one scores within ``grounding_margin`` of the lock and
+beats every other visible track by it.
 """
 
 from __future__ import annotations
@@ -82,9 +84,12 @@ class TargetSelector:
             lock = self._acquire(visible)
         else:
             self._update_confidence(lock, visible, rival_d2, informative)
-            if self.described and self.confidence < cfg.reacquire_threshold:
+            unseen = lock.time_since_update
+            if self.described and cfg.grounded_release_unseen and unseen >= cfg.grounded_release_unseen:
+                lock = self._release_grounded(lock, visible)
+            elif self.described and self.confidence < cfg.reacquire_threshold:
                 lock = self._maybe_switch(lock, visible)
-            elif not self.described and cfg.release_unseen and lock.time_since_update >= cfg.release_unseen:
+            elif not self.described and cfg.release_unseen and unseen >= cfg.release_unseen:
                 lock = self._release(lock, visible)
         if lock is not None:
             self.last_xy = lock.x[:2].copy()
@@ -155,6 +160,32 @@ class TargetSelector:
         self.lock_id = best.id
         self.switches += 1
         self.confidence = 0.25 * cfg.reacquire_threshold
+        return best
+
+    def _release_grounded(self, lock: Track, visible: list[Track]) -> Track:
+        """Described instruction, the locked track long unseen: move the lock to the best-grounded confirmed
+        visible newcomer (born or resumed since the target was last seen) if its grounding is within
+        ``grounding_margin`` of the lock's and beats every other visible track's by that margin; else keep
+        the lock. The target seen again on a new track scores like the stale lock, so ``_maybe_switch``
+        (a margin over the lock) never fires for it. There is no walking-reach test as in ``_release``:
+        the lock's last floor points are often someone else's by then (an occluder's), and the grounder,
+        not motion, carries identity here; a look-alike that matches the description as well as the
+        target can take the lock."""
+        cfg = self.cfg
+        seen = lock.last_seen_step
+        others = sorted((t for t in visible if t.id != lock.id and t.is_confirmed), key=lambda t: t.grounding,
+                        reverse=True)
+        if not others:
+            return lock
+        best = others[0]
+        runner_up = others[1].grounding if len(others) > 1 else -math.inf
+        lead = best.grounding - runner_up
+        if (not best.is_newcomer(seen) or best.grounding < lock.grounding - cfg.grounding_margin
+                or lead <= cfg.grounding_margin):
+            return lock
+        self.lock_id = best.id
+        self.switches += 1
+        self.confidence = float(0.5 + 0.5 * (1.0 - math.exp(-lead / cfg.grounding_margin))) * 0.8
         return best
 
     def _maybe_switch(self, lock: Track, visible: list[Track]) -> Track:
