@@ -84,3 +84,30 @@ def test_resume_keeps_records_of_other_overrides_apart(tmp_path):
     log.write_text(json.dumps({"episode_index": 0, "episode_hash": "abc", "policy": run_label(base)}) + "\n")
     assert set(_done(log, ["abc"], run_label(base))) == {0}
     assert _done(log, ["abc"], run_label(swapped)) == {}
+
+
+def test_a_one_worker_bench_runs_torch_on_one_thread_as_each_spawned_worker_does(tmp_path, episodes_file):
+    """torch's rounding depends on its thread count, so ``--workers 1`` pins it to the workers' one thread
+    for the run (and gives the caller's count back); otherwise it would record other episodes."""
+    import numpy as np
+    import torch
+
+    from comatrack.sim.bench import POLICIES, BenchConfig, PolicySpec, register_policy, run_bench
+
+    seen: list[int] = []
+
+    def probe(obs, info):
+        seen.append(torch.get_num_threads())
+        return np.zeros(3, np.float32)
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    register_policy("thread-probe", PolicySpec(lambda env, robot, overrides: probe, sensors="none"))
+    try:
+        run_bench(BenchConfig(suite="stt", split="val", policy="thread-probe", episodes=1, workers=1,
+                              episodes_file=str(episodes_file), out=str(tmp_path / "run")), progress=False)
+        assert seen and set(seen) == {1}
+        assert torch.get_num_threads() == 2
+    finally:
+        POLICIES.pop("thread-probe")
+        torch.set_num_threads(before)

@@ -7,10 +7,12 @@ and skips what is done), ``summary.json`` and ``summary.md``. Policies are looke
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import multiprocessing
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -124,6 +126,24 @@ def _init_worker(config: BenchConfig) -> None:
     _WORKER["policy_name"] = run_label(config)
 
 
+@contextlib.contextmanager
+def one_torch_thread():
+    """Run the body with torch (if a stage has loaded it) on one intra-op thread, as in each spawned worker
+    (``OMP_NUM_THREADS=1``), restoring the caller's count afterwards. torch's float rounding depends on its
+    thread count, and a closed loop turns a last-bit difference into another episode: without this a
+    ``--workers 1`` run would not give the records of a ``--workers 2`` one."""
+    torch = sys.modules.get("torch")  # sim needs no torch; a stage that uses it has imported it by now
+    if torch is None:
+        yield
+        return
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
 def episode_fingerprint(episode) -> str:
     """A short hash of an episode's content: a resumed run only reuses records of identical episodes."""
     text = json.dumps(episode.to_dict(), sort_keys=True, default=float)
@@ -149,7 +169,8 @@ def run_episode(env: TrackEnv, policy: Policy, index: int) -> dict[str, Any]:
 def evaluate(env: TrackEnv, policy: Policy, episodes: int, seed: int = 0) -> dict[str, Any]:
     """Run the first ``episodes`` episodes of ``env`` with ``policy`` in this process; returns the
     :func:`~comatrack.sim.metrics.summarize` metrics (SR/TR/CR with 95 % intervals)."""
-    records = [run_episode(env, policy, index) for index in range(episodes)]
+    with one_torch_thread():
+        records = [run_episode(env, policy, index) for index in range(episodes)]
     return summarize([outcome_from_dict(r) for r in records], [int(r["reference_length"]) for r in records],
                      seed=seed)
 
@@ -217,8 +238,9 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
         if config.workers == 1 or len(todo) <= 1:
             _init_worker(config)
             try:
-                for index in todo:
-                    record(_worker_run(index))
+                with one_torch_thread():
+                    for index in todo:
+                        record(_worker_run(index))
             finally:
                 _WORKER.pop("env").close()
         else:
