@@ -32,6 +32,10 @@ def test_bench_writes_outputs_and_resumes(tmp_path, episodes_file, capsys):
     assert [json.loads(line)["episode_index"] for line in lines] == [0, 1]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["episodes"] == 2 and {"SR", "TR", "CR", "SR_ci"} <= set(summary)
+    import numpy
+
+    assert summary["environment"]["versions"]["numpy"] == numpy.__version__  # what the figures depend on
+    assert summary["environment"]["cpu_count"] >= 1
     assert "| stt | val | expert | 2 |" in (out / "summary.md").read_text()
     assert "SR " in capsys.readouterr().out
     assert main(["report", str(out)]) == 0

@@ -12,6 +12,7 @@ import hashlib
 import json
 import multiprocessing
 import os
+import platform
 import sys
 import time
 from dataclasses import dataclass
@@ -262,13 +263,49 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
     return write_summary(config, records, out)
 
 
+RECORDED_VERSIONS = ("comatrack", "numpy", "scipy", "torch", "opencv-python-headless", "filterpy", "casadi", "osqp",
+                     "pybullet", "gymnasium")
+"""Packages whose versions ``summary.json`` records."""
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as handle:
+            return next((line.split(":", 1)[1].strip() for line in handle if line.startswith("model name")),
+                        platform.processor())
+    except OSError:
+        return platform.processor()
+
+
+def run_environment() -> dict[str, Any]:
+    """What a run's records depend on beyond the code and the episodes: package versions, the CPU, and
+    torch's kernel set (``torch_cpu_capability``, when a stage has loaded torch). Learned stages round
+    differently on another CPU, and a closed loop turns that into other episodes (README, "Command line")."""
+    from importlib import metadata
+
+    versions: dict[str, str | None] = {}
+    for name in RECORDED_VERSIONS:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    environment: dict[str, Any] = {"python": platform.python_version(), "machine": platform.machine(),
+                                   "cpu": _cpu_model(), "cpu_count": os.cpu_count(), "versions": versions}
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        environment["torch_cpu_capability"] = torch.backends.cpu.get_cpu_capability()
+    return environment
+
+
 def write_summary(config: BenchConfig, records: list[dict[str, Any]], out: Path) -> dict[str, Any]:
+    """Write ``summary.json`` (metrics, run label and :func:`run_environment` of this process: a resumed
+    run may hold records made elsewhere) and ``summary.md``; returns the summary."""
     outcomes = [outcome_from_dict(r) for r in records]
     metrics = summarize(outcomes, [int(r["reference_length"]) for r in records], seed=config.seed)
     summary = {"suite": config.suite, "split": config.split, "policy": config.policy, "label": run_label(config),
                "overrides": list(config.overrides),
                "opponent_policy": config.opponent_policy or (config.policy if config.suite.startswith("duel") else None),
-               **metrics}
+               **metrics, "environment": run_environment()}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / "summary.md").write_text(summary_table([summary]))
     return summary
