@@ -115,3 +115,19 @@ def test_a_one_worker_bench_runs_torch_on_one_thread_as_each_spawned_worker_does
     finally:
         POLICIES.pop("thread-probe")
         torch.set_num_threads(before)
+
+
+def test_a_second_bench_into_the_same_out_folder_is_refused_while_the_first_runs(tmp_path, episodes_file, capsys):
+    import fcntl
+
+    out = tmp_path / "run"
+    out.mkdir()
+    args = ["bench", "--suite", "stt", "--split", "val", "--policy", "expert", "--episodes-file", str(episodes_file),
+            "--out", str(out), "--quiet", "--episodes", "1"]
+    with open(out / ".lock", "w") as held:  # as a running bench holds it
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert main(args) == 2
+        assert "being written by another bench run" in capsys.readouterr().err
+        assert not (out / "episodes.jsonl").exists()
+    assert main(args) == 0  # released: the run goes ahead
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 1

@@ -211,6 +211,29 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
         policy_spec(config.opponent_policy)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
+    with _sole_writer(out):
+        return _run(config, out, progress)
+
+
+@contextlib.contextmanager
+def _sole_writer(out: Path):
+    """Hold ``out/.lock`` while a run writes there: two runs appending to one ``episodes.jsonl`` would
+    interleave their records, and the second would set the first's aside as another run's."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock
+        yield
+        return
+    with open(out / ".lock", "w") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ValueError(f"out={str(out)!r} is being written by another bench run; give this one its own "
+                             "--out, or wait for that one to finish (it resumes from the records)") from None
+        yield
+
+
+def _run(config: BenchConfig, out: Path, progress: bool) -> dict[str, Any]:
     log = out / "episodes.jsonl"
     probe = TrackEnv(suite=config.suite, split=config.split, episodes=config.episodes_file, sensors="none")
     total = len(probe.episodes) if config.episodes is None else min(config.episodes, len(probe.episodes))
