@@ -131,3 +131,45 @@ def test_a_second_bench_into_the_same_out_folder_is_refused_while_the_first_runs
         assert not (out / "episodes.jsonl").exists()
     assert main(args) == 0  # released: the run goes ahead
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 1
+
+
+PROBE_PLUGIN = '''
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from comatrack.sim.bench import PolicySpec, register_policy
+
+
+def _factory(env, robot, overrides):
+    def probe(obs, info):
+        Path(os.environ["THREAD_PROBE_DIR"], str(os.getpid())).write_text(str(torch.get_num_threads()))
+        return np.zeros(3, np.float32)
+    return probe
+
+
+register_policy("thread-probe", PolicySpec(_factory, sensors="none"))
+'''
+
+
+def test_spawned_bench_workers_run_torch_on_one_thread_whatever_omp_num_threads_says(tmp_path, episodes_file,
+                                                                                  monkeypatch):
+    import sys
+
+    from comatrack.sim.bench import POLICIES, BenchConfig, run_bench
+
+    (tmp_path / "thread_probe_plugin.py").write_text(PROBE_PLUGIN)
+    (tmp_path / "probes").mkdir()
+    monkeypatch.syspath_prepend(str(tmp_path))  # spawned workers inherit sys.path
+    monkeypatch.setenv("THREAD_PROBE_DIR", str(tmp_path / "probes"))
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    try:
+        run_bench(BenchConfig(suite="stt", split="val", policy="thread-probe", workers=2, out=str(tmp_path / "run"),
+                              episodes_file=str(episodes_file), plugins=("thread_probe_plugin",)), progress=False)
+    finally:
+        POLICIES.pop("thread-probe", None)
+        sys.modules.pop("thread_probe_plugin", None)
+    counts = [int(f.read_text()) for f in (tmp_path / "probes").iterdir()]
+    assert counts and set(counts) == {1}

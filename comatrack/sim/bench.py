@@ -129,10 +129,10 @@ def _init_worker(config: BenchConfig) -> None:
 
 @contextlib.contextmanager
 def one_torch_thread():
-    """Run the body with torch (if a stage has loaded it) on one intra-op thread, as in each spawned worker
-    (``OMP_NUM_THREADS=1``), restoring the caller's count afterwards. torch's float rounding depends on its
-    thread count, and a closed loop turns a last-bit difference into another episode: without this a
-    ``--workers 1`` run would not give the records of a ``--workers 2`` one."""
+    """Run the body with torch (if a stage has loaded it) on one intra-op thread, as each spawned worker
+    runs it (:func:`_init_pool_worker`), restoring the caller's count afterwards. torch's float rounding
+    depends on its thread count, and a closed loop turns a last-bit difference into another episode:
+    without this a ``--workers 1`` run would not give the records of a ``--workers 2`` one."""
     torch = sys.modules.get("torch")  # sim needs no torch; a stage that uses it has imported it by now
     if torch is None:
         yield
@@ -143,6 +143,13 @@ def one_torch_thread():
         yield
     finally:
         torch.set_num_threads(previous)
+
+
+def _init_pool_worker(config: BenchConfig) -> None:
+    _init_worker(config)
+    torch = sys.modules.get("torch")
+    if torch is not None:  # one thread even where the caller's OMP_NUM_THREADS asks for more
+        torch.set_num_threads(1)
 
 
 def episode_fingerprint(episode) -> str:
@@ -274,7 +281,7 @@ def _run(config: BenchConfig, out: Path, progress: bool) -> dict[str, Any]:
             os.environ.setdefault("OMP_NUM_THREADS", "1")
             try:
                 context = multiprocessing.get_context("spawn")
-                with context.Pool(config.workers, initializer=_init_worker, initargs=(config,)) as pool:
+                with context.Pool(config.workers, initializer=_init_pool_worker, initargs=(config,)) as pool:
                     for result in pool.imap_unordered(_worker_run, todo):
                         record(result)
             finally:
