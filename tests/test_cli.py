@@ -173,3 +173,10 @@ def test_spawned_bench_workers_run_torch_on_one_thread_whatever_omp_num_threads_
         sys.modules.pop("thread_probe_plugin", None)
     counts = [int(f.read_text()) for f in (tmp_path / "probes").iterdir()]
     assert counts and set(counts) == {1}
+    import torch
+
+    capability = torch.backends.cpu.get_cpu_capability()  # each worker's record names its kernel set
+    records = [json.loads(line) for line in (tmp_path / "run" / "episodes.jsonl").read_text().splitlines()]
+    assert [r["torch_cpu_capability"] for r in records] == [capability] * len(records)
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["environment"]["torch_cpu_capability"] \
+        == capability

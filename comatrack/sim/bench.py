@@ -186,7 +186,15 @@ def evaluate(env: TrackEnv, policy: Policy, episodes: int, seed: int = 0) -> dic
 def _worker_run(index: int) -> dict[str, Any]:
     record = run_episode(_WORKER["env"], _WORKER["policy"], index)
     record["policy"] = _WORKER["policy_name"]
+    capability = _torch_cpu_capability()
+    if capability is not None:  # the kernel set a learned stage's rounding depends on
+        record["torch_cpu_capability"] = capability
     return record
+
+
+def _torch_cpu_capability() -> str | None:
+    torch = sys.modules.get("torch")  # sim needs no torch; report it only where a stage has loaded it
+    return None if torch is None else str(torch.backends.cpu.get_cpu_capability())
 
 
 def _done(path: Path, fingerprints: list[str], policy: str) -> dict[int, dict[str, Any]]:
@@ -307,10 +315,11 @@ def _cpu_model() -> str:
         return platform.processor()
 
 
-def run_environment() -> dict[str, Any]:
+def run_environment(records: list[dict[str, Any]] = ()) -> dict[str, Any]:
     """What a run's records depend on beyond the code and the episodes: package versions, the CPU, and
-    torch's kernel set (``torch_cpu_capability``, when a stage has loaded torch). Learned stages round
-    differently on another CPU, and a closed loop turns that into other episodes (README, "Command line")."""
+    torch's kernel sets (``torch_cpu_capability``: those the ``records`` name, each worker's, else this
+    process's when a stage has loaded torch). Learned stages round differently on another CPU, and a
+    closed loop turns that into other episodes (README, "Command line")."""
     from importlib import metadata
 
     versions: dict[str, str | None] = {}
@@ -321,21 +330,24 @@ def run_environment() -> dict[str, Any]:
             versions[name] = None
     environment: dict[str, Any] = {"python": platform.python_version(), "machine": platform.machine(),
                                    "cpu": _cpu_model(), "cpu_count": os.cpu_count(), "versions": versions}
-    torch = sys.modules.get("torch")
-    if torch is not None:
-        environment["torch_cpu_capability"] = torch.backends.cpu.get_cpu_capability()
+    capabilities = sorted({r["torch_cpu_capability"] for r in records if "torch_cpu_capability" in r})
+    if not capabilities and _torch_cpu_capability() is not None:
+        capabilities = [_torch_cpu_capability()]
+    if capabilities:
+        environment["torch_cpu_capability"] = capabilities[0] if len(capabilities) == 1 else capabilities
     return environment
 
 
 def write_summary(config: BenchConfig, records: list[dict[str, Any]], out: Path) -> dict[str, Any]:
-    """Write ``summary.json`` (metrics, run label and :func:`run_environment` of this process: a resumed
-    run may hold records made elsewhere) and ``summary.md``; returns the summary."""
+    """Write ``summary.json`` (metrics, run label and :func:`run_environment`: the package versions and
+    CPU are this process's, while a resumed run may hold records made elsewhere) and ``summary.md``;
+    returns the summary."""
     outcomes = [outcome_from_dict(r) for r in records]
     metrics = summarize(outcomes, [int(r["reference_length"]) for r in records], seed=config.seed)
     summary = {"suite": config.suite, "split": config.split, "policy": config.policy, "label": run_label(config),
                "overrides": list(config.overrides),
                "opponent_policy": config.opponent_policy or (config.policy if config.suite.startswith("duel") else None),
-               **metrics, "environment": run_environment()}
+               **metrics, "environment": run_environment(records)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / "summary.md").write_text(summary_table([summary]))
     return summary
