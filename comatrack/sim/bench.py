@@ -17,7 +17,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -128,7 +128,7 @@ def _init_worker(config: BenchConfig) -> None:
 
 
 @contextlib.contextmanager
-def one_torch_thread():
+def one_torch_thread() -> Iterator[None]:
     """Run the body with torch (if a stage has loaded it) on one intra-op thread, as each spawned worker
     runs it (:func:`_init_pool_worker`), restoring the caller's count afterwards. torch's float rounding
     depends on its thread count, and a closed loop turns a last-bit difference into another episode:
@@ -231,7 +231,7 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
 
 
 @contextlib.contextmanager
-def _sole_writer(out: Path):
+def _sole_writer(out: Path) -> Iterator[None]:
     """Hold ``out/.lock`` while a run writes there: two runs appending to one ``episodes.jsonl`` would
     interleave their records, and the second would set the first's aside as another run's."""
     try:
