@@ -17,7 +17,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -315,7 +315,7 @@ def _cpu_model() -> str:
         return platform.processor()
 
 
-def run_environment(records: list[dict[str, Any]] = ()) -> dict[str, Any]:
+def run_environment(records: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
     """What a run's records depend on beyond the code and the episodes: package versions, the CPU, and
     torch's kernel sets (``torch_cpu_capability``: those the ``records`` name, each worker's, else this
     process's when a stage has loaded torch). Learned stages round differently on another CPU, and a
