@@ -1,10 +1,15 @@
 """The command line: episodes generate, bench (with resume) and video, on tiny budgets."""
 
+import fcntl
 import json
+import sys
 
+import numpy as np
 import pytest
+import torch
 
 from comatrack.cli import main
+from comatrack.sim.bench import POLICIES, BenchConfig, PolicySpec, register_policy, run_bench
 from comatrack.sim.episodes import load_episodes
 
 
@@ -32,9 +37,7 @@ def test_bench_writes_outputs_and_resumes(tmp_path, episodes_file, capsys):
     assert [json.loads(line)["episode_index"] for line in lines] == [0, 1]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["episodes"] == 2 and {"SR", "TR", "CR", "SR_ci"} <= set(summary)
-    import numpy
-
-    assert summary["environment"]["versions"]["numpy"] == numpy.__version__  # what the figures depend on
+    assert summary["environment"]["versions"]["numpy"] == np.__version__  # what the figures depend on
     assert summary["environment"]["cpu_count"] >= 1
     assert "| stt | val | expert | 2 |" in (out / "summary.md").read_text()
     assert "SR " in capsys.readouterr().out
@@ -93,11 +96,6 @@ def test_resume_keeps_records_of_other_overrides_apart(tmp_path):
 def test_a_one_worker_bench_runs_torch_on_one_thread_as_each_spawned_worker_does(tmp_path, episodes_file):
     """torch's rounding depends on its thread count, so ``--workers 1`` pins it to the workers' one thread
     for the run (and gives the caller's count back); otherwise it would record other episodes."""
-    import numpy as np
-    import torch
-
-    from comatrack.sim.bench import POLICIES, BenchConfig, PolicySpec, register_policy, run_bench
-
     seen: list[int] = []
 
     def probe(obs, info):
@@ -118,8 +116,6 @@ def test_a_one_worker_bench_runs_torch_on_one_thread_as_each_spawned_worker_does
 
 
 def test_a_second_bench_into_the_same_out_folder_is_refused_while_the_first_runs(tmp_path, episodes_file, capsys):
-    import fcntl
-
     out = tmp_path / "run"
     out.mkdir()
     args = ["bench", "--suite", "stt", "--split", "val", "--policy", "expert", "--episodes-file", str(episodes_file),
@@ -156,10 +152,6 @@ register_policy("thread-probe", PolicySpec(_factory, sensors="none"))
 
 def test_spawned_bench_workers_run_torch_on_one_thread_whatever_omp_num_threads_says(tmp_path, episodes_file,
                                                                                   monkeypatch):
-    import sys
-
-    from comatrack.sim.bench import POLICIES, BenchConfig, run_bench
-
     (tmp_path / "thread_probe_plugin.py").write_text(PROBE_PLUGIN)
     (tmp_path / "probes").mkdir()
     monkeypatch.syspath_prepend(str(tmp_path))  # spawned workers inherit sys.path
@@ -173,8 +165,6 @@ def test_spawned_bench_workers_run_torch_on_one_thread_whatever_omp_num_threads_
         sys.modules.pop("thread_probe_plugin", None)
     counts = [int(f.read_text()) for f in (tmp_path / "probes").iterdir()]
     assert counts and set(counts) == {1}
-    import torch
-
     capability = torch.backends.cpu.get_cpu_capability()  # each worker's record names its kernel set
     records = [json.loads(line) for line in (tmp_path / "run" / "episodes.jsonl").read_text().splitlines()]
     assert [r["torch_cpu_capability"] for r in records] == [capability] * len(records)

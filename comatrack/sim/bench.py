@@ -125,6 +125,18 @@ def _init_worker(config: BenchConfig) -> None:
     _WORKER["env"] = env
     _WORKER["policy"] = policy_spec(config.policy).factory(env, "tracker", config.overrides)
     _WORKER["policy_name"] = run_label(config)
+    _WORKER["torch_cpu_capability"] = _torch_cpu_capability()  # the policy has loaded its stages by now
+
+
+def _loaded_torch() -> Any:
+    """The torch module if a stage has imported it, else ``None``: sim needs no torch of its own."""
+    return sys.modules.get("torch")
+
+
+def _torch_cpu_capability() -> str | None:
+    """The kernel set a learned stage's rounding depends on, where torch is loaded."""
+    torch = _loaded_torch()
+    return None if torch is None else str(torch.backends.cpu.get_cpu_capability())
 
 
 @contextlib.contextmanager
@@ -133,7 +145,7 @@ def one_torch_thread() -> Iterator[None]:
     runs it (:func:`_init_pool_worker`), restoring the caller's count afterwards. torch's float rounding
     depends on its thread count, and a closed loop turns a last-bit difference into another episode:
     without this a ``--workers 1`` run would not give the records of a ``--workers 2`` one."""
-    torch = sys.modules.get("torch")  # sim needs no torch; a stage that uses it has imported it by now
+    torch = _loaded_torch()
     if torch is None:
         yield
         return
@@ -147,7 +159,7 @@ def one_torch_thread() -> Iterator[None]:
 
 def _init_pool_worker(config: BenchConfig) -> None:
     _init_worker(config)
-    torch = sys.modules.get("torch")
+    torch = _loaded_torch()
     if torch is not None:  # one thread even where the caller's OMP_NUM_THREADS asks for more
         torch.set_num_threads(1)
 
@@ -186,15 +198,9 @@ def evaluate(env: TrackEnv, policy: Policy, episodes: int, seed: int = 0) -> dic
 def _worker_run(index: int) -> dict[str, Any]:
     record = run_episode(_WORKER["env"], _WORKER["policy"], index)
     record["policy"] = _WORKER["policy_name"]
-    capability = _torch_cpu_capability()
-    if capability is not None:  # the kernel set a learned stage's rounding depends on
-        record["torch_cpu_capability"] = capability
+    if _WORKER["torch_cpu_capability"] is not None:
+        record["torch_cpu_capability"] = _WORKER["torch_cpu_capability"]
     return record
-
-
-def _torch_cpu_capability() -> str | None:
-    torch = sys.modules.get("torch")  # sim needs no torch; report it only where a stage has loaded it
-    return None if torch is None else str(torch.backends.cpu.get_cpu_capability())
 
 
 def _done(path: Path, fingerprints: list[str], policy: str) -> dict[int, dict[str, Any]]:
@@ -331,8 +337,8 @@ def run_environment(records: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
     environment: dict[str, Any] = {"python": platform.python_version(), "machine": platform.machine(),
                                    "cpu": _cpu_model(), "cpu_count": os.cpu_count(), "versions": versions}
     capabilities = sorted({r["torch_cpu_capability"] for r in records if "torch_cpu_capability" in r})
-    if not capabilities and _torch_cpu_capability() is not None:
-        capabilities = [_torch_cpu_capability()]
+    if not capabilities:
+        capabilities = [c for c in [_torch_cpu_capability()] if c is not None]
     if capabilities:
         environment["torch_cpu_capability"] = capabilities[0] if len(capabilities) == 1 else capabilities
     return environment
