@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 
@@ -12,7 +13,7 @@ from comatrack.contract import Detection, Detector, Embedder, Grounder
 from comatrack.perception import (ClassicalDetector, HSVEmbedder, KeywordGrounder, OracleDetector,
                                   PerceptionInputError, box_floor_point, floor_point, fuse_views,
                                   parse_instruction)
-from comatrack.perception.classical import cluster_scan
+from comatrack.perception.classical import _ViewCues, cluster_scan
 from comatrack.perception.common import box_iou, clean_lidar
 from comatrack.perception.projection import LidarRefiner, cylinder_box
 from comatrack.perception.synthetic import (SyntheticPerson, SyntheticRobot, SyntheticScene, make_cameras,
@@ -287,6 +288,55 @@ def test_lidar_clusters_split_at_range_jumps() -> None:
     assert widths[0][1] and widths[0][0] == pytest.approx(2 * 3.0 * np.sin(0.04), rel=0.3)
     assert not widths[1][1]  # the wall behind stands in front of nothing
 
+
+
+def test_lidar_clusters_wrap_round_and_a_no_return_neighbour_counts_as_behind() -> None:
+    angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    ranges = np.full(360, 8.0)
+    seam = np.abs(angles) > np.pi - 0.05  # a body straddling +-pi
+    ranges[seam] = 2.0
+    ranges[(angles > 1.0) & (angles < 1.1)] = 2.5  # a body with a no-return ray on its left
+    valid = np.ones(360, bool)
+    valid[np.flatnonzero(angles > 1.1)[0]] = False
+    clusters = cluster_scan(ranges, angles, valid)
+    bodies = [(c, front) for c, front in clusters if c.width < 1.0]
+    assert len(bodies) == 2 and all(front for _, front in bodies)
+    wrapped = next(c for c, _ in bodies if np.all(seam[c.indices]))
+    assert sorted(wrapped.indices.tolist()) == np.flatnonzero(seam).tolist()  # one cluster across the seam
+    assert np.allclose(np.linalg.norm(wrapped.points, axis=1), 2.0)
+
+
+def test_lidar_cluster_beside_an_occluder_counts_in_front_only_on_both_sides() -> None:
+    angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    ranges = np.full(360, 3.0)
+    ranges[(angles > 0.0) & (angles < 0.1)] = 6.0  # a body seen past an occluder's edge ...
+    ranges[(angles >= 0.1) & (angles < 0.3)] = 1.0  # ... right beside it, much nearer
+    ranges[(angles > -0.5) & (angles < -0.4)] = 4.0  # a body behind the wall line: in front of nothing
+    body = (angles > 0.0) & (angles < 0.1)
+    deep = (angles > -0.5) & (angles < -0.4)
+
+    def front_of(mask, both_sides):
+        found = [front for c, front in cluster_scan(ranges, angles, np.ones(360, bool), both_sides=both_sides)
+                 if np.array_equal(np.sort(c.indices), np.flatnonzero(mask))]
+        assert len(found) == 1
+        return found[0]
+
+    assert not front_of(body, False) and not front_of(body, True)  # 3 m wall on its right is nearer too
+    ranges[np.flatnonzero(body)[0] - 1] = 9.0  # open behind it on the right: half visible beside the occluder
+    assert front_of(body, False) and front_of(body, True)
+    assert not front_of(deep, False)
+
+
+def test_view_cues_mean_lab_is_the_box_mean_of_opencv_lab() -> None:
+    obs = render(_scene(SyntheticPerson(3.0, 0.0)))
+    image = np.asarray(obs.images["front"])
+    cues = _ViewCues(image, obs.cameras["front"], 0.022)
+    box = np.array([10.2, 20.7, 41.5, 60.0])
+    lab = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2LAB).astype(float)
+    np.testing.assert_array_equal(cues.mean_lab(box), lab[20:60, 10:42].reshape(-1, 3).mean(axis=0))
+    edge = cues.mean_lab(np.array([image.shape[1] - 0.5, 0.0, image.shape[1], 5.0]))  # one column wide
+    np.testing.assert_allclose(edge, lab[0:5, -1:].reshape(-1, 3).mean(axis=0))
+    assert cues.mean_lab(None) is None
 
 # --- bad input ------------------------------------------------------------------------------------------
 

@@ -6,8 +6,9 @@ A person box is split by fixed fractions of its height into an upper-body (torso
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import Any, Sequence
 
 import cv2
@@ -36,8 +37,8 @@ def region_pixels(image: np.ndarray, box: np.ndarray, region: str) -> np.ndarray
     bw, bh = x1 - x0, y1 - y0
     r0, r1 = y0 + top * bh, y0 + bottom * bh
     c0, c1 = x0 + left * bw, x0 + right * bw
-    r0i, c0i = int(np.clip(np.floor(r0), 0, h - 1)), int(np.clip(np.floor(c0), 0, w - 1))
-    r1i, c1i = int(np.clip(np.ceil(r1), r0i + 1, h)), int(np.clip(np.ceil(c1), c0i + 1, w))
+    r0i, c0i = math.floor(min(max(r0, 0), h - 1)), math.floor(min(max(c0, 0), w - 1))
+    r1i, c1i = math.ceil(min(max(r1, r0i + 1), h)), math.ceil(min(max(c1, c0i + 1), w))
     if x1 <= 0 or y1 <= 0 or x0 >= w or y0 >= h:
         return np.zeros((0, 3), dtype=np.uint8)
     return image[r0i:r1i, c0i:c1i].reshape(-1, 3)
@@ -89,14 +90,19 @@ class ColourNamer:
     def names(self) -> tuple[str, ...]:
         return tuple(name for name, _ in self.palette)
 
+    @cached_property
+    def _weighted_palette(self) -> tuple[np.ndarray, np.ndarray]:
+        """The Lab axis weights (3,) and the weighted Lab colours (K, 3) of the palette."""
+        weights = np.array([self.lightness_weight, 1.0, 1.0], dtype=np.float32)
+        return weights, _lab(np.array([rgb for _, rgb in self.palette])) * weights
+
     def distribution(self, pixels: np.ndarray) -> np.ndarray:
         """Mean colour-name probabilities (K,) over RGB pixels (N, 3); uniform when empty."""
         k = len(self.palette)
         if len(pixels) == 0:
             return np.full(k, 1.0 / k, dtype=np.float32)
-        weights = np.array([self.lightness_weight, 1.0, 1.0], dtype=np.float32)
+        weights, ref = self._weighted_palette
         lab = _lab(pixels) * weights
-        ref = _lab(np.array([rgb for _, rgb in self.palette])) * weights
         d = np.linalg.norm(lab[:, None, :] - ref[None, :, :], axis=2)
         logits = -(d - d.min(axis=1, keepdims=True)) / self.temperature
         p = np.exp(logits)

@@ -11,6 +11,7 @@ A body seen by two cameras yields one detection (the parts are fused by construc
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -57,46 +58,39 @@ def cluster_scan(ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray, jump
     if n == 0 or not np.any(ok):
         return []
     pts = np.column_stack([np.where(ok, r, 0.0) * np.cos(a), np.where(ok, r, 0.0) * np.sin(a)])
-    nxt = np.roll(np.arange(n), -1)
-    link = ok & ok[nxt] & (np.linalg.norm(pts - pts[nxt], axis=1) <= jump)  # link[i]: ray i joins ray i+1
+    gap = pts - np.concatenate([pts[1:], pts[:1]])  # to the next ray, wrapping round
+    link = ok & np.concatenate([ok[1:], ok[:1]]) & (np.sqrt(gap[:, 0] ** 2 + gap[:, 1] ** 2) <= jump)  # i joins i+1
     if np.all(link):
         return []  # one closed contour (a round room): no object in front of anything
     start = int(np.nonzero(~link)[0][0] + 1) % n  # first ray after a break
-    clusters: list[list[int]] = []
-    current: list[int] = []
-    for k in range(n):
-        i = (start + k) % n
-        if ok[i]:
-            current.append(i)
-        if not link[i]:
-            if current:
-                clusters.append(current)
-            current = []
-    if current:
-        clusters.append(current)
-    out = []
-    for members in clusters:
-        before, after = (members[0] - 1) % n, (members[-1] + 1) % n
-        mean_range = float(np.mean(r[members]))
-        behind = [(not ok[j]) or r[j] > mean_range + min_separation for j in (before, after)]
-        if both_sides:
-            occluder = [ok[j] and r[j] < mean_range - 3 * min_separation for j in (before, after)]
-            in_front = all(b or o for b, o in zip(behind, occluder)) and any(behind)
-        else:
-            in_front = any(behind)
-        out.append((LidarCluster(pts[members], keep[np.array(members)]), in_front))
-    return out
+    order = (start + np.arange(n)) % n  # rays from there round the circle; the last one is a break
+    cluster_of = np.concatenate([[0], np.cumsum(~link[order])[:-1]])  # breaks before each position
+    members = order[ok[order]]  # hit rays in cluster order
+    ids = cluster_of[ok[order]]
+    first = np.flatnonzero(np.concatenate([[True], ids[1:] != ids[:-1]]))
+    last = np.concatenate([first[1:], [len(ids)]]) - 1
+    mean_range = np.add.reduceat(r[members], first) / (last - first + 1)
+    before, after = (members[first] - 1) % n, (members[last] + 1) % n
+    behind = np.stack([~ok[j] | (r[j] > mean_range + min_separation) for j in (before, after)])
+    if both_sides:
+        occluder = np.stack([ok[j] & (r[j] < mean_range - 3 * min_separation) for j in (before, after)])
+        in_front = np.all(behind | occluder, axis=0) & np.any(behind, axis=0)
+    else:
+        in_front = np.any(behind, axis=0)
+    return [(LidarCluster(pts[members[f:l + 1]], keep[members[f:l + 1]]), bool(front))
+            for f, l, front in zip(first.tolist(), last.tolist(), in_front.tolist())]
 
 
 class _ViewCues:
-    """One view's precomputed cues: integral images of a skin mask and of Lab colour, and a fast
-    projection of robot-frame cylinders to clipped pixel boxes."""
+    """One view's cues: the integral image of a skin mask (computed when first needed: a view no candidate
+    falls in costs nothing), mean Lab colours of boxes, and a fast projection of robot-frame cylinders to
+    clipped pixel boxes."""
 
     def __init__(self, image: np.ndarray, camera, skin_tolerance: float) -> None:
         self.image = np.ascontiguousarray(image)
-        self.skin_mask = skin_image(self.image, skin_tolerance).astype(np.uint8)
-        self.skin = cv2.integral(self.skin_mask)
-        self._lab: np.ndarray | None = None
+        self._skin_tolerance = skin_tolerance
+        self._skin_mask: np.ndarray | None = None
+        self._skin: np.ndarray | None = None
         self.camera = camera
         inverse = np.linalg.inv(camera.extrinsics)
         self._p = (camera.intrinsics @ inverse[:3]).tolist()  # (3, 4) robot -> homogeneous pixels
@@ -106,11 +100,18 @@ class _ViewCues:
         self.width, self.height = camera.width, camera.height
 
     @property
-    def lab(self) -> np.ndarray:
-        """Integral image of the view in OpenCV 8-bit Lab (computed on first use)."""
-        if self._lab is None:
-            self._lab = cv2.integral(cv2.cvtColor(self.image, cv2.COLOR_RGB2LAB).astype(np.float32))
-        return self._lab
+    def skin_mask(self) -> np.ndarray:
+        """Skin mask (H, W) uint8 of the view (computed on first use)."""
+        if self._skin_mask is None:
+            self._skin_mask = skin_image(self.image, self._skin_tolerance).astype(np.uint8)
+        return self._skin_mask
+
+    @property
+    def skin(self) -> np.ndarray:
+        """Integral image of :attr:`skin_mask` (computed on first use)."""
+        if self._skin is None:
+            self._skin = cv2.integral(self.skin_mask)
+        return self._skin
 
     def sees(self, xy: np.ndarray, half_angle: float = np.radians(60.0)) -> bool:
         """Whether ``xy`` lies within ``half_angle`` of the optical axis (a cheap pre-test)."""
@@ -129,36 +130,42 @@ class _ViewCues:
         (a0, a1, a2, a3), (b0, b1, b2, b3), (c0, c1, c2, c3) = self._p
         us, vs = [], []
         for sx, sy in ((cx + radius * nx, cy + radius * ny), (cx - radius * nx, cy - radius * ny)):
+            u_side, v_side, w_side = a0 * sx + a1 * sy, b0 * sx + b1 * sy, c0 * sx + c1 * sy
             for z in (z0, z1):
-                w = c0 * sx + c1 * sy + c2 * z + c3
+                w = w_side + c2 * z + c3
                 if w < 0.1:
                     return None
-                us.append((a0 * sx + a1 * sy + a2 * z + a3) / w)
-                vs.append((b0 * sx + b1 * sy + b2 * z + b3) / w)
+                us.append((u_side + a2 * z + a3) / w)
+                vs.append((v_side + b2 * z + b3) / w)
         x0, x1 = min(max(min(us), 0.0), self.width), min(max(max(us), 0.0), self.width)
         y0, y1 = min(max(min(vs), 0.0), self.height), min(max(max(vs), 0.0), self.height)
         if x1 - x0 < 1.0 or y1 - y0 < 1.0:
             return None
         return np.array([x0, y0, x1, y1])
 
-    def _sum(self, ii: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, int]:
-        x0, y0 = int(np.floor(box[0])), int(np.floor(box[1]))
-        x1, y1 = max(int(np.ceil(box[2])), x0 + 1), max(int(np.ceil(box[3])), y0 + 1)
-        x1, y1 = min(x1, self.width), min(y1, self.height)
-        total = ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]
-        return total, (x1 - x0) * (y1 - y0)
+    def _bounds(self, box: np.ndarray) -> tuple[int, int, int, int]:
+        """Pixel bounds ``x0, y0, x1, y1`` (end exclusive, at least one pixel) of a box."""
+        x0, y0 = math.floor(box[0]), math.floor(box[1])
+        x1, y1 = max(math.ceil(box[2]), x0 + 1), max(math.ceil(box[3]), y0 + 1)
+        return x0, y0, min(x1, self.width), min(y1, self.height)
 
     def skin_fraction(self, box: np.ndarray | None) -> float:
         if box is None:
             return 0.0
-        total, n = self._sum(self.skin, box)
-        return float(total) / max(n, 1)
+        x0, y0, x1, y1 = self._bounds(box)
+        ii = self.skin
+        total = ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]
+        return float(total) / max((x1 - x0) * (y1 - y0), 1)
 
     def mean_lab(self, box: np.ndarray | None) -> np.ndarray | None:
+        """Mean OpenCV 8-bit Lab colour (3,) of the pixels in a box (converted per box: a few small boxes
+        per view cost less than the whole image)."""
         if box is None:
             return None
-        total, n = self._sum(self.lab, box)
-        return np.asarray(total, dtype=float) / max(n, 1)
+        x0, y0, x1, y1 = self._bounds(box)
+        crop = np.ascontiguousarray(self.image[y0:y1, x0:x1])
+        total = cv2.cvtColor(crop, cv2.COLOR_RGB2LAB).reshape(-1, 3).sum(axis=0)
+        return np.asarray(total, dtype=float) / max((x1 - x0) * (y1 - y0), 1)
 
 
 @dataclass(frozen=True)

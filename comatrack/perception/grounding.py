@@ -47,10 +47,13 @@ class KeywordGrounder:
         self.config = make_config(KeywordGrounderConfig, config, overrides)
         self._namer = ColourNamer(self.config.palette, self.config.temperature)
         self._index = {name: i for i, name in enumerate(self._namer.names)}
+        self._parsed: tuple[str, Any] | None = None  # the last instruction and its attributes (one per episode)
 
     def score(self, instruction: str, observation: Observation, detections: Sequence[Detection]) -> np.ndarray:
         """Scores (N,) in [0, 1] for ``detections``."""
-        attrs = parse_instruction(instruction)
+        if self._parsed is None or self._parsed[0] != instruction:
+            self._parsed = (instruction, parse_instruction(instruction))
+        attrs = self._parsed[1]
         scores = np.zeros(len(detections))
         for i, det in enumerate(detections):
             if det.label != "person":
