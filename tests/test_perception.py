@@ -336,6 +336,7 @@ def test_view_cues_mean_lab_is_the_box_mean_of_opencv_lab() -> None:
     np.testing.assert_array_equal(cues.mean_lab(box), lab[20:60, 10:42].reshape(-1, 3).mean(axis=0))
     edge = cues.mean_lab(np.array([image.shape[1] - 0.5, 0.0, image.shape[1], 5.0]))  # one column wide
     np.testing.assert_allclose(edge, lab[0:5, -1:].reshape(-1, 3).mean(axis=0))
+    np.testing.assert_array_equal(cues.mean_lab(np.array([image.shape[1], 0.0, image.shape[1], 5.0])), np.zeros(3))
     assert cues.mean_lab(None) is None
 
 # --- bad input ------------------------------------------------------------------------------------------

@@ -163,9 +163,11 @@ class _ViewCues:
         if box is None:
             return None
         x0, y0, x1, y1 = self._bounds(box)
+        if x1 <= x0 or y1 <= y0:  # a box on the image's far edge holds no pixel
+            return np.zeros(3)
         crop = np.ascontiguousarray(self.image[y0:y1, x0:x1])
         total = cv2.cvtColor(crop, cv2.COLOR_RGB2LAB).reshape(-1, 3).sum(axis=0)
-        return np.asarray(total, dtype=float) / max((x1 - x0) * (y1 - y0), 1)
+        return np.asarray(total, dtype=float) / ((x1 - x0) * (y1 - y0))
 
 
 @dataclass(frozen=True)
