@@ -289,7 +289,6 @@ def test_lidar_clusters_split_at_range_jumps() -> None:
     assert not widths[1][1]  # the wall behind stands in front of nothing
 
 
-
 def test_lidar_clusters_wrap_round_and_a_no_return_neighbour_counts_as_behind() -> None:
     angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
     ranges = np.full(360, 8.0)
@@ -338,6 +337,7 @@ def test_view_cues_mean_lab_is_the_box_mean_of_opencv_lab() -> None:
     np.testing.assert_allclose(edge, lab[0:5, -1:].reshape(-1, 3).mean(axis=0))
     np.testing.assert_array_equal(cues.mean_lab(np.array([image.shape[1], 0.0, image.shape[1], 5.0])), np.zeros(3))
     assert cues.mean_lab(None) is None
+
 
 # --- bad input ------------------------------------------------------------------------------------------
 
