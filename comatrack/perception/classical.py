@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import cv2
@@ -77,8 +78,11 @@ def cluster_scan(ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray, jump
         in_front = np.all(behind | occluder, axis=0) & np.any(behind, axis=0)
     else:
         in_front = np.any(behind, axis=0)
-    return [(LidarCluster(pts[members[f:l + 1]], keep[members[f:l + 1]]), bool(front))
-            for f, l, front in zip(first.tolist(), last.tolist(), in_front.tolist())]
+    out = []
+    for f, l, front in zip(first.tolist(), last.tolist(), in_front.tolist()):
+        rays = members[f:l + 1]
+        out.append((LidarCluster(pts[rays], keep[rays]), front))
+    return out
 
 
 class _ViewCues:
@@ -89,8 +93,6 @@ class _ViewCues:
     def __init__(self, image: np.ndarray, camera, skin_tolerance: float) -> None:
         self.image = np.ascontiguousarray(image)
         self._skin_tolerance = skin_tolerance
-        self._skin_mask: np.ndarray | None = None
-        self._skin: np.ndarray | None = None
         self.camera = camera
         inverse = np.linalg.inv(camera.extrinsics)
         self._p = (camera.intrinsics @ inverse[:3]).tolist()  # (3, 4) robot -> homogeneous pixels
@@ -99,19 +101,15 @@ class _ViewCues:
         self.axis = camera.extrinsics[:2, 2] / max(float(np.hypot(*camera.extrinsics[:2, 2])), 1e-9)
         self.width, self.height = camera.width, camera.height
 
-    @property
+    @cached_property
     def skin_mask(self) -> np.ndarray:
         """Skin mask (H, W) uint8 of the view (computed on first use)."""
-        if self._skin_mask is None:
-            self._skin_mask = skin_image(self.image, self._skin_tolerance).astype(np.uint8)
-        return self._skin_mask
+        return skin_image(self.image, self._skin_tolerance).astype(np.uint8)
 
-    @property
+    @cached_property
     def skin(self) -> np.ndarray:
         """Integral image of :attr:`skin_mask` (computed on first use)."""
-        if self._skin is None:
-            self._skin = cv2.integral(self.skin_mask)
-        return self._skin
+        return cv2.integral(self.skin_mask)
 
     def sees(self, xy: np.ndarray, half_angle: float = np.radians(60.0)) -> bool:
         """Whether ``xy`` lies within ``half_angle`` of the optical axis (a cheap pre-test)."""

@@ -12,7 +12,7 @@ from comatrack.registry import register
 
 from .appearance import ColourNamer, region_pixels, skin_fraction
 from .common import PerceptionInputError, make_config, require
-from .language import COLOUR_RGB, Attributes, parse_instruction
+from .language import COLOUR_RGB, parse_instruction
 
 
 @dataclass(frozen=True)
@@ -47,13 +47,10 @@ class KeywordGrounder:
         self.config = make_config(KeywordGrounderConfig, config, overrides)
         self._namer = ColourNamer(self.config.palette, self.config.temperature)
         self._index = {name: i for i, name in enumerate(self._namer.names)}
-        self._parsed: tuple[str, Attributes] | None = None  # the last instruction and its attributes (one per episode)
 
     def score(self, instruction: str, observation: Observation, detections: Sequence[Detection]) -> np.ndarray:
         """Scores (N,) in [0, 1] for ``detections``."""
-        if self._parsed is None or self._parsed[0] != instruction:
-            self._parsed = (instruction, parse_instruction(instruction))
-        attrs = self._parsed[1]
+        attrs = parse_instruction(instruction)
         scores = np.zeros(len(detections))
         for i, det in enumerate(detections):
             if det.label != "person":

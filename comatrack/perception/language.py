@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from functools import lru_cache
 
 COLOUR_RGB: dict[str, tuple[int, int, int]] = {
     "red": (217, 26, 26),
@@ -89,9 +90,11 @@ def _backward_copula(tokens: list[str], slots: list[str | None], i: int, window:
     return None
 
 
+@lru_cache(maxsize=256)
 def parse_instruction(text: str, window: int = 3) -> Attributes:
     """Bind each colour word to a garment/accessory word: the one before it when a copula joins them
     ("shirt that is red"), else the nearest after it, else before it, at most ``window`` tokens away; unbound colours fill the upper, then the lower slot in order of appearance.
+    Cached: grounders ask about the episode's one instruction every step (``Attributes`` is frozen).
     """
     tokens = tokenize(text)
     slots = [_slot_of(t) for t in tokens]
