@@ -386,6 +386,60 @@ def test_detections_without_floor_point_are_ignored() -> None:
         memory.update([det], np.zeros(2), np.zeros(3))
 
 
+# -- fast paths agree with the plain computations ---------------------------------------------------------
+@pytest.mark.parametrize("shape", [(1, 5), (4, 1), (1, 1), (3, 4)])
+def test_assign_fast_paths_match_the_solver(shape: tuple[int, int]) -> None:
+    from scipy.optimize import linear_sum_assignment
+
+    from comatrack.memory.association import INFEASIBLE, assign
+
+    rng = np.random.default_rng(shape[0] * 10 + shape[1])
+    for _ in range(50):
+        cost = rng.uniform(0.0, 2.0, shape)
+        cost[rng.random(shape) < 0.3] = INFEASIBLE
+        limit = rng.uniform(0.5, 1.5, shape)
+        rows, cols = linear_sum_assignment(cost)
+        assert assign(cost) == [(r, c) for r, c in zip(rows, cols) if cost[r, c] < INFEASIBLE]
+        gain = np.where(cost < INFEASIBLE, np.minimum(cost - limit, 0.0), 0.0)
+        rows, cols = linear_sum_assignment(gain)
+        assert assign(cost, limit) == [(r, c) for r, c in zip(rows, cols) if gain[r, c] < 0.0]
+
+
+def test_rivals_are_the_nearest_other_gated_detection_or_confirmed_track() -> None:
+    from types import SimpleNamespace
+
+    from comatrack.memory.tracker import MultiObjectTracker
+
+    cfg = KalmanMemoryConfig()
+    rng = np.random.default_rng(4)
+    tracker = MultiObjectTracker(cfg, "person")
+    for _ in range(20):
+        T, N = rng.integers(1, 6), rng.integers(1, 6)
+        tracker.tracks = [SimpleNamespace(is_confirmed=bool(rng.random() < 0.7)) for _ in range(T)]
+        d2 = rng.uniform(0.0, 2.0 * cfg.gate_chi2, (T, N))
+        app = np.where(rng.random((T, N)) < 0.3, np.nan, rng.uniform(0.0, 2.0 * cfg.appearance_gate, (T, N)))
+        pairs = list(zip(rng.permutation(T)[: min(T, N)].tolist(), rng.permutation(N)[: min(T, N)].tolist()))
+        in_gate = (d2 <= cfg.gate_chi2) & (np.isnan(app) | (app <= cfg.appearance_gate))
+        expected = []
+        for i, j in pairs:
+            others = [d2[i, l] for l in range(N) if l != j and in_gate[i, l]]
+            claimants = [d2[k, j] for k in range(T) if k != i and in_gate[k, j] and tracker.tracks[k].is_confirmed]
+            expected.append(min(others + claimants, default=math.inf))
+        assert tracker._rivals(pairs, d2, app) == expected
+
+
+def test_a_batch_of_states_moves_to_the_robot_frame_as_one_state_at_a_time() -> None:
+    from comatrack.memory.frames import Frame
+
+    rng = np.random.default_rng(5)
+    frame = Frame(np.array([1.5, -2.0, 2.3]))
+    x, P = rng.normal(size=(10, 4)), rng.normal(size=(10, 4, 4))
+    batch = frame.state_to_robot(x, P)
+    for k in range(10):  # exactly: the window's beliefs must not depend on how many there are
+        for part, single in zip(batch, frame.state_to_robot(x[k], P[k])):
+            assert np.array_equal(part[k], single)
+
+
 # -- invalid parameters -----------------------------------------------------------------------------------
 @pytest.mark.parametrize("field, value", [
     ("dt", 0.0), ("process_noise", -1.0), ("measurement_std", float("nan")), ("gate_chi2", 0.0),

@@ -19,8 +19,8 @@ def mahalanobis_sq(tracks: Sequence[Track], z: np.ndarray, R: np.ndarray) -> tup
     covariances R (N, 2, 2), d^2 = y' S^-1 y with y = z - H x, S = H P H' + R, and log det S (T, N)."""
     if not tracks or len(z) == 0:
         return np.zeros((len(tracks), len(z))), np.zeros((len(tracks), len(z)))
-    xs = np.array([t.kf.x[:2, 0] for t in tracks])
-    Ps = np.array([t.kf.P[:2, :2] for t in tracks])
+    xs = np.array([t.kf.x for t in tracks])[:, :2, 0]
+    Ps = np.array([t.kf.P for t in tracks])[:, :2, :2]
     y = z[None, :, :] - xs[:, None, :]
     S = Ps[:, None] + R[None]
     a, b, c, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 0], S[..., 1, 1]
@@ -36,12 +36,13 @@ def appearance_distance(tracks: Sequence[Track], embeddings: np.ndarray | None,
     out = np.full((len(tracks), len(has_embedding)), np.nan)
     if embeddings is None or not has_embedding.any():
         return out
-    cols = np.flatnonzero(has_embedding)
-    E = embeddings[cols]
+    every = bool(has_embedding.all())
+    cols = slice(None) if every else has_embedding.nonzero()[0]
+    E_T = (embeddings if every else embeddings[cols]).T
     for i, track in enumerate(tracks):
         gallery = track.gallery
-        if gallery.shape[0] and gallery.shape[1] == E.shape[1]:
-            out[i, cols] = 1.0 - (gallery @ E.T).max(axis=0)
+        if gallery.shape[0] and gallery.shape[1] == E_T.shape[0]:
+            out[i, cols] = 1.0 - (gallery @ E_T).max(axis=0)
     return out
 
 
@@ -67,8 +68,18 @@ def assign(cost: np.ndarray, limit: np.ndarray | None = None) -> list[tuple[int,
     if cost.size == 0:
         return []
     if limit is None:
-        rows, cols = linear_sum_assignment(cost)
-        return [(int(r), int(c)) for r, c in zip(rows, cols) if cost[r, c] < INFEASIBLE]
+        pairs = _solve(cost)
+        return [(r, c) for r, c in pairs if cost[r, c] < INFEASIBLE]
     gain = np.where(cost < INFEASIBLE, np.minimum(cost - limit, 0.0), 0.0)
-    rows, cols = linear_sum_assignment(gain)
-    return [(int(r), int(c)) for r, c in zip(rows, cols) if gain[r, c] < 0.0]
+    return [(r, c) for r, c in _solve(gain) if gain[r, c] < 0.0]
+
+
+def _solve(cost: np.ndarray) -> list[tuple[int, int]]:
+    """``linear_sum_assignment`` as (row, column) pairs; a single row or column (most cascade levels, the
+    opponent's tracker) is its minimum, without the solver's set-up."""
+    if cost.shape[0] == 1:
+        return [(0, int(cost[0].argmin()))]
+    if cost.shape[1] == 1:
+        return [(int(cost[:, 0].argmin()), 0)]
+    rows, cols = linear_sum_assignment(cost)
+    return list(zip(rows.tolist(), cols.tolist()))

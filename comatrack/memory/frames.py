@@ -37,9 +37,11 @@ class Frame:
         return self.rot @ cov @ self.rot.T
 
     def state_to_robot(self, x: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Odometry-frame state (4,) and covariance (4, 4) -> robot-frame position (2,), velocity (2,) and
-        covariance (4, 4). The velocity is the ground velocity expressed on the robot's axes."""
-        position = self.points_to_robot(x[:2])
-        velocity = x[2:] @ self.rot
+        """Odometry-frame states (..., 4) and covariances (..., 4, 4) -> robot-frame positions (..., 2),
+        velocities (..., 2) and covariances (..., 4, 4). A velocity is the ground velocity expressed on the
+        robot's axes."""
+        # as stacks of row vectors, so that a batch of states gives the same bits as one state at a time
+        position = self.points_to_robot(x[..., None, :2])[..., 0, :]
+        velocity = (x[..., None, 2:] @ self.rot)[..., 0, :]
         cov = self.rot4.T @ P @ self.rot4
         return position, velocity, cov

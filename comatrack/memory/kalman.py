@@ -43,10 +43,12 @@ def fuse_views(detections: Sequence[Detection], grounding: np.ndarray, merge_dis
     if merge_distance <= 0 or len(dets) < 2 or len({d.view for d in dets}) < 2:
         return dets, scores
     xy = np.array([d.floor_xy for d in dets], dtype=float)
-    views = np.array([d.view for d in dets])
-    labels = np.array([d.label for d in dets])
-    close = ((np.linalg.norm(xy[:, None] - xy[None], axis=2) < merge_distance)
-             & (views[:, None] != views[None]) & (labels[:, None] == labels[None]))
+    codes: dict[str, int] = {}
+    views = np.array([codes.setdefault(d.view, len(codes)) for d in dets])
+    labels = np.array([codes.setdefault("label:" + d.label, len(codes)) for d in dets])
+    offsets = xy[:, None] - xy[None]
+    distance = np.sqrt(np.add.reduce(offsets * offsets, axis=2))  # np.linalg.norm's arithmetic, without its checks
+    close = (distance < merge_distance) & (views[:, None] != views[None]) & (labels[:, None] == labels[None])
     if not close.any():
         return dets, scores
     alive = np.ones(len(dets), dtype=bool)
@@ -89,6 +91,8 @@ class KalmanMemory:
         self.people = MultiObjectTracker(self.config, "person")
         self.robots = MultiObjectTracker(self.config.for_robots(), "robot")
         self.selector = TargetSelector(self.config)
+        self._default_cov = np.eye(2) * self.config.measurement_std**2
+        self._min_cov = np.eye(2) * self.config.min_measurement_std**2
         self.reset()
 
     def reset(self, selection: str | None = None) -> None:
@@ -122,7 +126,7 @@ class KalmanMemory:
         people = [k for k, d in enumerate(dets) if d.label != "robot"]
         robots = [k for k, d in enumerate(dets) if d.label == "robot"]
         person_scores = scores[people]
-        informative = person_scores.size > 1 and float(np.ptp(person_scores)) > cfg.grounding_tie_tol
+        informative = person_scores.size > 1 and float(person_scores.max() - person_scores.min()) > cfg.grounding_tie_tol
 
         step = self.step_count
         lock = self.selector.lock_id
@@ -141,24 +145,23 @@ class KalmanMemory:
                              None if target.detection is None else target.detection.box,
                              None if target.detection is None else target.detection.view)
             self._window.append(snap)
-            belief = self._belief(snap, frame)
-        else:
-            belief = None
-        window = tuple(self._belief(s, frame) for s in self._window)
+        window = self._beliefs(self._window, frame)
+        belief = window[-1] if target is not None else None
         return MemoryOutput(target=belief, opponent=self._opponent(frame), window=window)
 
     # -- helpers -----------------------------------------------------------------------------------------
     def _measurements(self, dets: list[Detection], grounding: np.ndarray, frame: Frame) -> Measurements:
-        cfg = self.config
         n = len(dets)
         xy = np.array([d.floor_xy for d in dets], dtype=float).reshape(n, 2)
-        R = np.empty((n, 2, 2))
-        for k, d in enumerate(dets):
-            R[k] = np.asarray(d.floor_cov, dtype=float) if d.floor_cov is not None else np.eye(2) * cfg.measurement_std**2
-        R = frame.cov_to_odom(R) + np.eye(2) * cfg.min_measurement_std**2
-        has = np.array([d.embedding is not None for d in dets], dtype=bool)
+        R = np.array([self._default_cov if d.floor_cov is None else d.floor_cov for d in dets],
+                     dtype=float).reshape(n, 2, 2)
+        R = frame.cov_to_odom(R) + self._min_cov
+        embedded = [d.embedding is not None for d in dets]
+        has = np.array(embedded, dtype=bool)
         emb = None
-        if has.any():
+        if n and all(embedded):
+            emb = np.array([np.ravel(d.embedding) for d in dets], dtype=float)
+        elif has.any():
             size = next(np.asarray(d.embedding).size for d in dets if d.embedding is not None)
             emb = np.zeros((n, size))
             for k, d in enumerate(dets):
@@ -166,11 +169,17 @@ class KalmanMemory:
                     emb[k] = np.asarray(d.embedding, dtype=float).ravel()
         return Measurements(frame.points_to_odom(xy), R, emb, has, grounding, xy, dets, frame.origin)
 
-    def _belief(self, snap: _Snapshot, frame: Frame) -> TargetBelief:
-        position, velocity, cov = frame.state_to_robot(snap.x, snap.P)
-        return TargetBelief(position=position, velocity=velocity, covariance=cov, visible=snap.visible,
-                            steps_since_seen=snap.steps_since_seen, identity_confidence=snap.confidence,
-                            track_id=snap.track_id, box=snap.box, view=snap.view)
+    @staticmethod
+    def _beliefs(snaps: Sequence[_Snapshot], frame: Frame) -> tuple[TargetBelief, ...]:
+        """Snapshots as beliefs in the current robot frame (one batched transform)."""
+        if not snaps:
+            return ()
+        positions, velocities, covs = frame.state_to_robot(np.array([s.x for s in snaps]),
+                                                           np.array([s.P for s in snaps]))
+        return tuple(TargetBelief(position=p, velocity=v, covariance=c, visible=s.visible,
+                                  steps_since_seen=s.steps_since_seen, identity_confidence=s.confidence,
+                                  track_id=s.track_id, box=s.box, view=s.view)
+                     for s, p, v, c in zip(snaps, positions, velocities, covs))
 
     def _opponent(self, frame: Frame) -> OpponentBelief | None:
         confirmed = [t for t in self.robots.tracks if t.is_confirmed]

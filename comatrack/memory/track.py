@@ -16,7 +16,7 @@ from comatrack.memory.config import KalmanMemoryConfig
 
 def inv2(S: np.ndarray) -> np.ndarray:
     """Closed-form inverse of a 2x2 matrix (filterpy's ``KalmanFilter.inv`` hook; 10x faster than LAPACK)."""
-    a, b, c, d = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
+    (a, b), (c, d) = S.tolist()  # Python floats: the same IEEE arithmetic as numpy scalars, without their overhead
     return np.array([[d, -b], [-c, a]]) / (a * d - b * c)
 
 
@@ -168,7 +168,10 @@ class Track:
         if self.time_since_update > self.cfg.resume_gap:
             self.resumed_step = step
             self.resumed_xy = np.array(z[:2], dtype=float)
-        self.kf.update(z, R=R)
+        # filterpy's own reshaping of z and checks of R cost more than its arithmetic: give it a column and
+        # the matrices it would use anyway
+        self.kf.R = R
+        self.kf.update(z.reshape(2, 1), H=self.model.H)
         self.hits += 1
         self.time_since_update = 0
         self.last_seen_step = step

@@ -6,6 +6,7 @@ deletions."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,6 +50,7 @@ class MultiObjectTracker:
         self.tracks: list[Track] = []
         self._next_id = 0
         self._id_offset = {"person": 0, "robot": 100000}.get(label, 200000)
+        self._nll_max = float(-2.0 * np.log(2.0 * np.pi * cfg.birth_density)) if cfg.birth_density > 0 else math.inf
         self.rival_d2: dict[int, float] = {}
         """Per matched track id: smallest d^2 of another look-alike detection inside its gate, or of another
         confirmed track to its detection (inf if none): how ambiguous its match was."""
@@ -81,12 +83,11 @@ class MultiObjectTracker:
             # a detection is only this track's if that is likelier than a person newly appearing there:
             # N(z; Hx, S) >= birth_density, i.e. d^2 + log det S <= -2 log(2 pi birth_density). Binds for
             # long-coasting tracks, whose broad prediction would otherwise take a look-alike 2 m away.
-            nll_max = -2.0 * np.log(2.0 * np.pi * cfg.birth_density)
+            nll_max = self._nll_max
             cost[d2 + logdet > nll_max] = INFEASIBLE
             # the cost at which a pair is worth no more than a miss plus a birth (see ``assign``)
-            known = ~np.isnan(app)
-            limit = np.full(cost.shape, nll_max / cfg.gate_chi2)
-            limit[known] = (1.0 - cfg.appearance_weight) * nll_max / cfg.gate_chi2 + cfg.appearance_weight
+            limit = np.where(np.isnan(app), nll_max / cfg.gate_chi2,
+                             (1.0 - cfg.appearance_weight) * nll_max / cfg.gate_chi2 + cfg.appearance_weight)
         else:
             limit = None
         self._limit = limit
@@ -108,27 +109,19 @@ class MultiObjectTracker:
 
         held = self._ambiguous(matches, confirmed, evidence, cost, has_app=use_appearance and meas.embeddings is not None)
         self.rival_d2 = {}
-        similar = np.isnan(app) | (app <= cfg.appearance_gate)
-        in_gate = (d2 <= cfg.gate_chi2) & similar
-        matched_rows = set()
-        is_confirmed = np.array([t.is_confirmed for t in self.tracks], dtype=bool)
-        for i, j in matches:
+        committed = [(i, j) for i, j in matches if i not in held]
+        rivals = self._rivals(committed, d2, app)
+        for (i, j), rival in zip(committed, rivals):
             t = self.tracks[i]
-            matched_rows.add(i)
-            if i in held:
-                continue
-            others = in_gate[i].copy()
-            others[j] = False
-            claimants = in_gate[:, j] & is_confirmed
-            claimants[i] = False
-            rival = min(d2[i, others].min(initial=np.inf), d2[claimants, j].min(initial=np.inf))
-            self.rival_d2[t.id] = float(rival)
-            a = None if np.isnan(app[i, j]) else float(app[i, j])
+            self.rival_d2[t.id] = rival
+            a = float(app[i, j])
+            a = None if math.isnan(a) else a
             R = meas.R[j]
             if d2[i, j] > cfg.robust_d2:  # heavy-tailed floor points: down-weight a surprising one (Huber-like)
                 R = R * (d2[i, j] / cfg.robust_d2)
             t.update(meas.z[j], R, meas.detections[j], float(meas.grounding[j]), step, d2[i, j], a,
-                     add_appearance=not np.isfinite(rival))
+                     add_appearance=not math.isfinite(rival))
+        matched_rows = {i for i, _ in matches}
         for i, t in enumerate(self.tracks):
             if i in held:
                 t.ambiguous_steps += 1
@@ -138,12 +131,31 @@ class MultiObjectTracker:
                 t.hold_cost = 0.0
             if i not in matched_rows or i in held:
                 t.mark_missed(protected=(t.id == protected))
-        for j in np.flatnonzero(free):
+        for j in free.nonzero()[0]:
             self.tracks.append(Track(self._id_offset + self._next_id, self.label, meas.z[j], meas.R[j], self.model,
                                      cfg, meas.detections[j], float(meas.grounding[j]), step))
             self._next_id += 1
         self.tracks = [t for t in self.tracks if t.state is not TrackState.DELETED]
         return self.tracks
+
+    def _rivals(self, pairs: list[tuple[int, int]], d2: np.ndarray, app: np.ndarray) -> list[float]:
+        """Per matched (track, detection) pair: the smallest d^2 of another look-alike detection inside the
+        track's gate, or of another confirmed track to the detection (inf if none)."""
+        if not pairs:
+            return []
+        if len(self.tracks) == 1 and d2.shape[1] == 1:  # one track, one detection (the opponent, mostly)
+            return [math.inf]
+        cfg = self.cfg
+        in_gate = (d2 <= cfg.gate_chi2) & (np.isnan(app) | (app <= cfg.appearance_gate))
+        gated = np.where(in_gate, d2, np.inf)
+        rows, cols = np.array(pairs).T
+        k = np.arange(len(pairs))
+        other_detections = gated[rows]  # (M, N)
+        other_detections[k, cols] = np.inf
+        confirmed = np.array([t.is_confirmed for t in self.tracks], dtype=bool)
+        other_tracks = np.where(confirmed[:, None], gated[:, cols], np.inf)  # (T, M)
+        other_tracks[rows, k] = np.inf
+        return np.minimum(other_detections.min(axis=1), other_tracks.min(axis=0)).tolist()
 
     def _ambiguous(self, matches: list[tuple[int, int]], confirmed: list[int], evidence: np.ndarray,
                    cost: np.ndarray, has_app: bool) -> dict[int, float]:
@@ -157,16 +169,17 @@ class MultiObjectTracker:
             return {}
         margin = cfg.ambiguity_d2 / cfg.gate_chi2 * ((1.0 - cfg.appearance_weight) if has_app else 1.0)
         col_of = {i: j for i, j in matches}
+        evidence, cost = evidence.tolist(), cost.tolist()  # scalar reads below: Python lists are faster
         # only recently seen (or already held) tracks can contest: an old coasting track whose broad
         # prediction drifts over a well-tracked person must not freeze that person's track
         live = {i for i in confirmed
                 if self.tracks[i].time_since_update <= cfg.ambiguity_max_unseen or self.tracks[i].ambiguous_steps}
         held: dict[int, float] = {}
         for i, j in matches:
-            if i not in live or evidence[i, j] >= INFEASIBLE:  # not contested: a rescue outside the gate
+            if i not in live or evidence[i][j] >= INFEASIBLE:  # not contested: a rescue outside the gate
                 continue
             for k in live:
-                if k == i or evidence[k, j] >= INFEASIBLE:
+                if k == i or evidence[k][j] >= INFEASIBLE:
                     continue
                 # a held track contests beyond ``ambiguity_max_unseen`` only a track held with it, and the
                 # evidence it gathered while held weighs only there: a held clone's broadening prediction
@@ -177,14 +190,14 @@ class MultiObjectTracker:
                 e = evidence if together else cost
                 l = col_of.get(k)
                 if l is None:
-                    gap = e[k, j] - e[i, j]
-                elif e[i, l] < INFEASIBLE:
-                    gap = e[i, l] + e[k, j] - e[i, j] - e[k, l]
+                    gap = e[k][j] - e[i][j]
+                elif e[i][l] < INFEASIBLE:
+                    gap = e[i][l] + e[k][j] - e[i][j] - e[k][l]
                 else:
                     continue
                 if gap < margin:
-                    held[i] = cost[i, j]
-                    held[k] = cost[k, l] if l is not None else cost[k, j]
+                    held[i] = cost[i][j]
+                    held[k] = cost[k][l] if l is not None else cost[k][j]
         return {i: c for i, c in held.items() if self.tracks[i].ambiguous_steps < cfg.ambiguity_hold}
 
     def _cascade(self, confirmed: list[int], evidence: np.ndarray, free: np.ndarray,
@@ -215,7 +228,7 @@ class MultiObjectTracker:
                 meas: Measurements, free: np.ndarray) -> list[tuple[int, int]]:
         taken = {i for i, _ in matches}
         rows = [i for i in confirmed if i not in taken and unseen[i] <= self.cfg.rescue_max_unseen]
-        cols = np.flatnonzero(free)
+        cols = free.nonzero()[0]
         if not rows or cols.size == 0:
             return []
         cfg = self.cfg
@@ -238,10 +251,10 @@ class MultiObjectTracker:
     @staticmethod
     def _match(rows: list[int], cost: np.ndarray, free: np.ndarray,
                limit: np.ndarray | None = None) -> list[tuple[int, int]]:
-        cols = np.flatnonzero(free)
+        cols = free.nonzero()[0]
         if not rows or cols.size == 0:
             return []
-        pairs = assign(cost[np.ix_(rows, cols)], None if limit is None else limit[np.ix_(rows, cols)])
+        pairs = assign(cost[rows][:, cols], None if limit is None else limit[rows][:, cols])
         out = [(rows[r], int(cols[c])) for r, c in pairs]
         for _, j in out:
             free[j] = False
@@ -254,7 +267,7 @@ class MultiObjectTracker:
         cfg = self.cfg
         taken = {i for i, _ in matches}
         rows = [i for i in coasting if i not in taken]
-        cols = np.flatnonzero(free)
+        cols = free.nonzero()[0]
         if not rows or cols.size == 0:
             return []
         cost = np.full((len(rows), cols.size), 1e6)
