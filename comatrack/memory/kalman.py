@@ -43,9 +43,7 @@ def fuse_views(detections: Sequence[Detection], grounding: np.ndarray, merge_dis
     if merge_distance <= 0 or len(dets) < 2 or len({d.view for d in dets}) < 2:
         return dets, scores
     xy = np.array([d.floor_xy for d in dets], dtype=float)
-    codes: dict[str, int] = {}
-    views = np.array([codes.setdefault(d.view, len(codes)) for d in dets])
-    labels = np.array([codes.setdefault("label:" + d.label, len(codes)) for d in dets])
+    views, labels = _codes([d.view for d in dets]), _codes([d.label for d in dets])
     offsets = xy[:, None] - xy[None]
     distance = np.sqrt(np.add.reduce(offsets * offsets, axis=2))  # np.linalg.norm's arithmetic, without its checks
     close = (distance < merge_distance) & (views[:, None] != views[None]) & (labels[:, None] == labels[None])
@@ -74,6 +72,12 @@ def fuse_views(detections: Sequence[Detection], grounding: np.ndarray, merge_dis
         out_d.append(det)
         out_g.append(g)
     return out_d, np.asarray(out_g, dtype=float)
+
+
+def _codes(names: list[str]) -> np.ndarray:
+    """(N,) integer codes of names, equal where the names are (cheaper to compare than string arrays)."""
+    index = {name: k for k, name in enumerate(dict.fromkeys(names))}
+    return np.array([index[name] for name in names])
 
 
 @register("memory", "kalman")

@@ -171,7 +171,7 @@ class Track:
         # filterpy's own reshaping of z and checks of R cost more than its arithmetic: give it a column and
         # the matrices it would use anyway
         self.kf.R = R
-        self.kf.update(z.reshape(2, 1), H=self.model.H)
+        self.kf.update(np.asarray(z, dtype=float).reshape(2, 1), H=self.model.H)
         self.hits += 1
         self.time_since_update = 0
         self.last_seen_step = step
