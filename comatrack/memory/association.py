@@ -70,7 +70,19 @@ def assign(cost: np.ndarray, limit: np.ndarray | None = None) -> list[tuple[int,
     if limit is None:
         pairs = _solve(cost)
         return [(r, c) for r, c in pairs if cost[r, c] < INFEASIBLE]
-    gain = np.where(cost < INFEASIBLE, np.minimum(cost - limit, 0.0), 0.0)
+    return assign_gains(pair_gains(cost, limit))
+
+
+def pair_gains(cost: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """What pairing saves against leaving both unmatched, as a cost to minimise: ``min(cost - limit, 0)``
+    where feasible, else 0 (elementwise, so the gains of a sub-matrix are the sub-matrix of the gains)."""
+    return np.where(cost < INFEASIBLE, np.minimum(cost - limit, 0.0), 0.0)
+
+
+def assign_gains(gain: np.ndarray) -> list[tuple[int, int]]:
+    """:func:`assign` on precomputed :func:`pair_gains`: the pairs that save something."""
+    if gain.size == 0:
+        return []
     return [(r, c) for r, c in _solve(gain) if gain[r, c] < 0.0]
 
 

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from comatrack.contract import Detection
-from comatrack.memory.association import (INFEASIBLE, appearance_distance, assign, combined_cost,
-                                          mahalanobis_sq)
+from comatrack.memory.association import (INFEASIBLE, appearance_distance, assign, assign_gains, combined_cost,
+                                          mahalanobis_sq, pair_gains)
 from comatrack.memory.config import KalmanMemoryConfig
 from comatrack.memory.track import MotionModel, Track, TrackState
 
@@ -90,7 +90,6 @@ class MultiObjectTracker:
                              (1.0 - cfg.appearance_weight) * nll_max / cfg.gate_chi2 + cfg.appearance_weight)
         else:
             limit = None
-        self._limit = limit
         free = np.ones(n, dtype=bool)
 
         confirmed = [i for i, t in enumerate(self.tracks) if t.is_confirmed]
@@ -101,11 +100,13 @@ class MultiObjectTracker:
         hold = np.array([t.hold_cost for t in self.tracks])[:, None] if self.tracks else np.zeros((0, 1))
         evidence = cost + hold if self.tracks else cost
         evidence[cost >= INFEASIBLE] = INFEASIBLE
-        self._limit_evidence = None if limit is None else limit + hold
+        # the gains of pairing (see ``assign``), once for the whole matrix: every cascade level takes a slice
+        self._gain = None if limit is None else pair_gains(cost, limit)
+        self._gain_evidence = None if limit is None else pair_gains(evidence, limit + hold)
         matches = self._cascade(confirmed, evidence, free, meas)
         if appearance_reid and coasting:
             matches += self._match_by_appearance(coasting, matches, meas, app, free)
-        matches += self._match(tentative, cost, free, self._limit)
+        matches += self._match(tentative, cost, free, self._gain)
 
         held = self._ambiguous(matches, confirmed, evidence, cost, has_app=use_appearance and meas.embeddings is not None)
         self.rival_d2 = {}
@@ -114,13 +115,12 @@ class MultiObjectTracker:
         for (i, j), rival in zip(committed, rivals):
             t = self.tracks[i]
             self.rival_d2[t.id] = rival
-            a = float(app[i, j])
-            a = None if math.isnan(a) else a
+            a, d = float(app[i, j]), float(d2[i, j])
             R = meas.R[j]
-            if d2[i, j] > cfg.robust_d2:  # heavy-tailed floor points: down-weight a surprising one (Huber-like)
-                R = R * (d2[i, j] / cfg.robust_d2)
-            t.update(meas.z[j], R, meas.detections[j], float(meas.grounding[j]), step, d2[i, j], a,
-                     add_appearance=not math.isfinite(rival))
+            if d > cfg.robust_d2:  # heavy-tailed floor points: down-weight a surprising one (Huber-like)
+                R = R * (d / cfg.robust_d2)
+            t.update(meas.z[j], R, meas.detections[j], float(meas.grounding[j]), step, d,
+                     None if math.isnan(a) else a, add_appearance=not math.isfinite(rival))
         matched_rows = {i for i, _ in matches}
         for i, t in enumerate(self.tracks):
             if i in held:
@@ -210,7 +210,7 @@ class MultiObjectTracker:
         that has been coasting for seconds)."""
         cfg = self.cfg
         if not cfg.cascade:
-            return self._match(confirmed, evidence, free, self._limit_evidence)
+            return self._match(confirmed, evidence, free, self._gain_evidence)
         matches: list[tuple[int, int]] = []
         unseen = {i: self.tracks[i].time_since_update for i in confirmed}
         rescued = cfg.rescue_distance <= 0
@@ -219,7 +219,7 @@ class MultiObjectTracker:
                 matches += self._rescue(confirmed, unseen, matches, meas, free)
                 rescued = True
             matches += self._match([i for i in confirmed if unseen[i] == level], evidence, free,
-                                   self._limit_evidence)
+                                   self._gain_evidence)
         if not rescued:
             matches += self._rescue(confirmed, unseen, matches, meas, free)
         return matches
@@ -250,11 +250,13 @@ class MultiObjectTracker:
 
     @staticmethod
     def _match(rows: list[int], cost: np.ndarray, free: np.ndarray,
-               limit: np.ndarray | None = None) -> list[tuple[int, int]]:
+               gain: np.ndarray | None = None) -> list[tuple[int, int]]:
+        """Assign ``rows`` to the free detections by ``gain`` (the matrix's :func:`pair_gains`) if given,
+        else by ``cost``; the matched detections are no longer free."""
         cols = free.nonzero()[0]
         if not rows or cols.size == 0:
             return []
-        pairs = assign(cost[rows][:, cols], None if limit is None else limit[rows][:, cols])
+        pairs = assign(cost[rows][:, cols]) if gain is None else assign_gains(gain[rows][:, cols])
         out = [(rows[r], int(cols[c])) for r, c in pairs]
         for _, j in out:
             free[j] = False
