@@ -169,17 +169,17 @@ class MultiObjectTracker:
             return {}
         margin = cfg.ambiguity_d2 / cfg.gate_chi2 * ((1.0 - cfg.appearance_weight) if has_app else 1.0)
         col_of = {i: j for i, j in matches}
-        evidence, cost = evidence.tolist(), cost.tolist()  # scalar reads below: Python lists are faster
+        ev, co = evidence.tolist(), cost.tolist()  # the scalar reads below are faster on Python lists
         # only recently seen (or already held) tracks can contest: an old coasting track whose broad
         # prediction drifts over a well-tracked person must not freeze that person's track
         live = {i for i in confirmed
                 if self.tracks[i].time_since_update <= cfg.ambiguity_max_unseen or self.tracks[i].ambiguous_steps}
         held: dict[int, float] = {}
         for i, j in matches:
-            if i not in live or evidence[i][j] >= INFEASIBLE:  # not contested: a rescue outside the gate
+            if i not in live or ev[i][j] >= INFEASIBLE:  # not contested: a rescue outside the gate
                 continue
             for k in live:
-                if k == i or evidence[k][j] >= INFEASIBLE:
+                if k == i or ev[k][j] >= INFEASIBLE:
                     continue
                 # a held track contests beyond ``ambiguity_max_unseen`` only a track held with it, and the
                 # evidence it gathered while held weighs only there: a held clone's broadening prediction
@@ -187,7 +187,7 @@ class MultiObjectTracker:
                 together = bool(self.tracks[i].ambiguous_steps and self.tracks[k].ambiguous_steps)
                 if not together and self.tracks[k].time_since_update > cfg.ambiguity_max_unseen:
                     continue
-                e = evidence if together else cost
+                e = ev if together else co
                 l = col_of.get(k)
                 if l is None:
                     gap = e[k][j] - e[i][j]
@@ -196,8 +196,8 @@ class MultiObjectTracker:
                 else:
                     continue
                 if gap < margin:
-                    held[i] = cost[i][j]
-                    held[k] = cost[k][l] if l is not None else cost[k][j]
+                    held[i] = co[i][j]
+                    held[k] = co[k][l] if l is not None else co[k][j]
         return {i: c for i, c in held.items() if self.tracks[i].ambiguous_steps < cfg.ambiguity_hold}
 
     def _cascade(self, confirmed: list[int], evidence: np.ndarray, free: np.ndarray,
