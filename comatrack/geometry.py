@@ -18,6 +18,12 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
     return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
 
 
+def norm2(x: float, y: float) -> float:
+    """Length of the vector (x, y) with ``np.linalg.norm``'s arithmetic (the square root of the dot
+    product), without a numpy call: cheaper for the scalar loops of the stages."""
+    return math.sqrt(x * x + y * y)
+
+
 def rotation(theta: float) -> np.ndarray:
     """2x2 rotation matrix for a counter-clockwise angle ``theta`` (rad)."""
     c, s = np.cos(theta), np.sin(theta)

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from comatrack.contract import VIEWS, Detection, Observation
+from comatrack.geometry import norm2
 from comatrack.registry import register
 
 from .appearance import skin_image
@@ -36,7 +37,8 @@ class LidarCluster:
 
     @property
     def width(self) -> float:
-        return float(np.linalg.norm(self.points[-1] - self.points[0]))
+        (x0, y0), (x1, y1) = self.points[0].tolist(), self.points[-1].tolist()
+        return norm2(x1 - x0, y1 - y0)
 
 
 def cluster_scan(ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray, jump: float = 0.3,
@@ -85,6 +87,23 @@ def cluster_scan(ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray, jump
     return out
 
 
+_PROJECTIONS: dict[bytes, tuple[list[list[float]], np.ndarray, np.ndarray]] = {}
+
+
+def _projection(camera) -> tuple[list[list[float]], np.ndarray, np.ndarray]:
+    """A camera's robot-to-pixel matrix (3, 4) as nested lists, its floor position (2,) m and its optical
+    axis on the floor (2,), unit; cached by calibration (the cameras stay fixed within an episode)."""
+    key = camera.intrinsics.tobytes() + camera.extrinsics.tobytes()
+    found = _PROJECTIONS.get(key)
+    if found is None:
+        if len(_PROJECTIONS) >= 64:
+            _PROJECTIONS.clear()
+        inverse = np.linalg.inv(camera.extrinsics)
+        axis = camera.extrinsics[:2, 2] / max(float(np.hypot(*camera.extrinsics[:2, 2])), 1e-9)
+        found = _PROJECTIONS[key] = ((camera.intrinsics @ inverse[:3]).tolist(), camera.position[:2].copy(), axis)
+    return found
+
+
 class _ViewCues:
     """One view's cues: the integral image of a skin mask (computed when first needed: a view no candidate
     falls in costs nothing), mean Lab colours of boxes, and a fast projection of robot-frame cylinders to
@@ -94,11 +113,8 @@ class _ViewCues:
         self.image = np.ascontiguousarray(image)
         self._skin_tolerance = skin_tolerance
         self.camera = camera
-        inverse = np.linalg.inv(camera.extrinsics)
-        self._p = (camera.intrinsics @ inverse[:3]).tolist()  # (3, 4) robot -> homogeneous pixels
-        self.position = camera.position[:2]
+        self._p, self.position, self.axis = _projection(camera)
         self._px, self._py = float(self.position[0]), float(self.position[1])
-        self.axis = camera.extrinsics[:2, 2] / max(float(np.hypot(*camera.extrinsics[:2, 2])), 1e-9)
         self.width, self.height = camera.width, camera.height
 
     @cached_property
@@ -235,7 +251,7 @@ class ClassicalDetector:
         detections: list[Detection] = []
         for cand, cluster in enumerate(candidates):
             surface = cluster.points.mean(axis=0)
-            distance = max(float(np.linalg.norm(surface)), 1e-6)
+            distance = max(norm2(*surface.tolist()), 1e-6)
             centre = surface * (distance + c.body_radius) / distance
             for view, box, score, label, cue in self._verify(cues, centre):
                 xy = centre if label == "person" else surface * (distance + c.robot_body_radius) / distance
@@ -314,7 +330,7 @@ class ClassicalDetector:
             return [(v[0], v[1], float(0.5 + 0.5 * min(1.0, max(v[2], 0.0) / 0.3)), "person", v[2]) for v in views]
         contrasts = [(v[0], cue_box, contrast) for v in views
                      for cue_box, contrast in [self._robot_contrast(v[3], centre)] if contrast is not None]
-        near = float(np.linalg.norm(centre)) <= c.unverified_range or len(views) >= 2  # close, or on a seam
+        near = norm2(*centre.tolist()) <= c.unverified_range or len(views) >= 2  # close, or on a seam
         if (near and not any(v[4] for v in views) and contrasts and max(k for _, _, k in contrasts) < c.robot_contrast
                 and max(self._side_contrast(v[3], centre) for v in views) >= c.robot_contrast):
             # head unverifiable (above the image, or on a seam): a body that continues above robot height

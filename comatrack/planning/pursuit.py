@@ -3,14 +3,14 @@ to a place with a clear view when a wall hides the target (``seek_sight``)."""
 
 from __future__ import annotations
 
-from typing import Any
-
+import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from comatrack.contract import N_WAYPOINTS, WAYPOINT_DT, ProposerInput, TargetBelief
-from comatrack.geometry import wrap_angle
+from comatrack.geometry import norm2, wrap_angle
 from comatrack.planning import _checks
 from comatrack.planning.kinematics import hold_waypoints
 from comatrack.planning.sight import segments_blocked, wall_segments
@@ -107,21 +107,26 @@ class PursuitProposer:
         """Waypoints (H, 3) toward ``follow_distance`` short of the predicted target, or toward ``viewpoint``."""
         cfg = self.config
         out = np.zeros((cfg.horizon, 3))
-        pos, heading = np.zeros(2), 0.0
+        # scalar arithmetic on Python floats: five steps of 2-vectors cost more in numpy calls than in maths
+        tx, ty, vx, vy = float(target[0]), float(target[1]), float(velocity[0]), float(velocity[1])
+        limit, max_turn = cfg.max_speed * cfg.dt, cfg.max_yaw_rate * cfg.dt
+        x = y = heading = 0.0
         for k in range(cfg.horizon):
-            predicted = target + velocity * (k + 1) * cfg.dt
-            sight = predicted - pos
-            dist = float(np.linalg.norm(sight))
+            px, py = tx + vx * (k + 1) * cfg.dt, ty + vy * (k + 1) * cfg.dt  # the predicted target
+            dist = norm2(px - x, py - y)
             if dist > 1e-9:
-                goal = predicted - cfg.follow_distance * sight / dist if viewpoint is None else viewpoint
-                step = goal - pos
-                length = float(np.linalg.norm(step))
-                limit = cfg.max_speed * cfg.dt
-                pos = pos + (step if length <= limit else step * (limit / length))
-                bearing = np.arctan2(*(predicted - pos)[::-1]) if np.linalg.norm(predicted - pos) > 1e-9 else heading
-                turn = float(np.clip(wrap_angle(bearing - heading), -cfg.max_yaw_rate * cfg.dt, cfg.max_yaw_rate * cfg.dt))
-                heading += turn
-            out[k] = (pos[0], pos[1], wrap_angle(heading))
+                if viewpoint is None:
+                    gx, gy = px - cfg.follow_distance * (px - x) / dist, py - cfg.follow_distance * (py - y) / dist
+                else:
+                    gx, gy = float(viewpoint[0]), float(viewpoint[1])
+                sx, sy = gx - x, gy - y
+                length = norm2(sx, sy)
+                if length > limit:
+                    sx, sy = sx * (limit / length), sy * (limit / length)
+                x, y = x + sx, y + sy
+                bearing = math.atan2(py - y, px - x) if norm2(px - x, py - y) > 1e-9 else heading
+                heading += min(max(wrap_angle(bearing - heading), -max_turn), max_turn)
+            out[k] = (x, y, wrap_angle(heading))
         return out
 
     def _target_motion(self, belief: TargetBelief) -> tuple[np.ndarray, np.ndarray]:
