@@ -77,6 +77,40 @@ def test_thrown_point_is_taken_without_cascade_and_rescue() -> None:
     assert taken >= 3
 
 
+# -- the clone in front steps back into view as the target goes behind it ---------------------------------
+def occluder_episode(seed: int, clone_tracked: bool = True) -> Episode:
+    """A clone walks 0.6 m in front of the target (first in view), 4 degrees off its line of sight. It is missed for two steps
+    (19-20); at step 21 the target goes behind it for 14 steps while the clone is seen again: its detection
+    lies on the target's bearing, within the rescue's range error of the target's track, and on the
+    clone's own (briefly coasting) prediction. With ``clone_tracked=False`` the clone is first seen at 21."""
+    rng = np.random.default_rng(seed)
+    steps = 50
+    look = appearance(rng)
+    target = Walker(0, line((2.6, 0.0), (0.0, -0.1), steps), look)
+    target.visible = (np.arange(steps) < 21) | (np.arange(steps) >= 35)
+    clone = Walker(1, line((2.0, 0.15), (0.0, -0.1), steps), look)
+    clone.visible = (np.arange(steps) >= 21) | ((np.arange(steps) < 19) & clone_tracked)
+    return render([target, clone], static_robot(steps), rng, target_id=0, noise=QUIET)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_target_track_does_not_rescue_the_detection_of_the_clone_hiding_it(seed: int) -> None:
+    episode = occluder_episode(seed)
+    outputs = run_memory(KalmanMemory(), episode, selection="first_in_view")
+    assert 1 not in lock_matched_ids(episode, outputs), "the target's track rescued the occluding clone"
+    assert evaluate(episode, outputs).correct_fraction == 1.0
+
+
+def test_the_same_detection_is_rescued_when_no_track_claims_it() -> None:
+    """The contrast: a clone nobody tracked yet looks to the memory like the target's floor point thrown
+    in range, and the rescue takes it; only the clone's own track tells the two apart."""
+    taken = 0
+    for seed in SEEDS:
+        episode = occluder_episode(seed, clone_tracked=False)
+        taken += 1 in lock_matched_ids(episode, run_memory(KalmanMemory(), episode, selection="first_in_view"))
+    assert taken >= 3
+
+
 # -- a clone at the edge of a coasting target's gate --------------------------------------------------------
 def edge_clone_episode(seed: int) -> Episode:
     """The target walks behind a wall for 1.8 s; 1.5 s in, an identical person steps out about 1.9 m from

@@ -103,7 +103,7 @@ class MultiObjectTracker:
         # the gains of pairing (see ``assign``), once for the whole matrix: every cascade level takes a slice
         self._gain = None if limit is None else pair_gains(cost, limit)
         self._gain_evidence = None if limit is None else pair_gains(evidence, limit + hold)
-        matches = self._cascade(confirmed, evidence, free, meas)
+        matches = self._cascade(confirmed, evidence, free, meas, d2)
         if appearance_reid and coasting:
             matches += self._match_by_appearance(coasting, matches, meas, app, free)
         matches += self._match(tentative, cost, free, self._gain)
@@ -201,13 +201,16 @@ class MultiObjectTracker:
         return {i: c for i, c in held.items() if self.tracks[i].ambiguous_steps < cfg.ambiguity_hold}
 
     def _cascade(self, confirmed: list[int], evidence: np.ndarray, free: np.ndarray,
-                 meas: Measurements) -> list[tuple[int, int]]:
+                 meas: Measurements, d2: np.ndarray) -> list[tuple[int, int]]:
         """Match confirmed tracks in order of steps unseen (DeepSORT's matching cascade), so a long-coasting
         track's broad prediction cannot take a detection from a track seen a moment ago. Before any track
         unseen for longer than ``rescue_max_unseen`` steps is matched, such recently seen tracks left
         unmatched may take a free detection within ``rescue_distance`` of their prediction (a floor point
         thrown off by occlusion or the image edge belongs to the person just seen there, not to a track
-        that has been coasting for seconds)."""
+        that has been coasting for seconds), unless another unmatched confirmed track, unseen for at most
+        ``ambiguity_max_unseen`` steps, has that detection inside its gate and nearer its own prediction (then
+        it is that track's: the person it follows, seen again after a step or two hidden, not the rescued
+        track's, which that person now hides)."""
         cfg = self.cfg
         if not cfg.cascade:
             return self._match(confirmed, evidence, free, self._gain_evidence)
@@ -216,16 +219,16 @@ class MultiObjectTracker:
         rescued = cfg.rescue_distance <= 0
         for level in sorted(set(unseen.values())):
             if not rescued and level > cfg.rescue_max_unseen:
-                matches += self._rescue(confirmed, unseen, matches, meas, free)
+                matches += self._rescue(confirmed, unseen, matches, meas, free, d2)
                 rescued = True
             matches += self._match([i for i in confirmed if unseen[i] == level], evidence, free,
                                    self._gain_evidence)
         if not rescued:
-            matches += self._rescue(confirmed, unseen, matches, meas, free)
+            matches += self._rescue(confirmed, unseen, matches, meas, free, d2)
         return matches
 
     def _rescue(self, confirmed: list[int], unseen: dict[int, int], matches: list[tuple[int, int]],
-                meas: Measurements, free: np.ndarray) -> list[tuple[int, int]]:
+                meas: Measurements, free: np.ndarray, d2: np.ndarray) -> list[tuple[int, int]]:
         taken = {i for i, _ in matches}
         rows = [i for i in confirmed if i not in taken and unseen[i] <= self.cfg.rescue_max_unseen]
         cols = free.nonzero()[0]
@@ -242,6 +245,15 @@ class MultiObjectTracker:
             ra, rb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
             da = np.abs(np.angle(np.exp(1j * (np.arctan2(b[:, 1], b[:, 0])[None] - np.arctan2(a[:, 1], a[:, 0])[:, None]))))
             ok |= (da <= cfg.rescue_bearing) & (np.abs(rb[None] - ra[:, None]) <= cfg.rescue_range * ra[:, None])
+        # a detection inside the gate of another unmatched track seen a moment ago (so its prediction is still
+        # sharp), and nearer that track's prediction, is that track's
+        others = [i for i in confirmed if i not in taken and unseen[i] <= cfg.ambiguity_max_unseen]
+        if len(others) > 1:
+            oxy = np.array([self.tracks[i].x[:2] for i in others])
+            other_dist = np.linalg.norm(z[None] - oxy[:, None], axis=2)  # (O, C)
+            claims = (d2[np.ix_(others, cols)] <= cfg.gate_chi2)[:, None, :] & (other_dist[:, None, :] < dist[None])
+            claims &= (np.array(others)[:, None] != np.array(rows)[None, :])[:, :, None]  # (O, R, C)
+            ok &= ~claims.any(axis=0)
         cost = np.where(ok, dist, INFEASIBLE)
         out = [(rows[r], int(cols[c])) for r, c in assign(cost)]
         for _, j in out:
