@@ -14,6 +14,8 @@ its exact inverse, so ``rollout(waypoints_to_velocities(w)) == w``.
 
 from __future__ import annotations
 
+import math
+
 import casadi as ca
 import numpy as np
 
@@ -34,14 +36,20 @@ def casadi_step(dt: float = WAYPOINT_DT) -> ca.Function:
 def rollout(velocities: np.ndarray, dt: float = WAYPOINT_DT, wrap: bool = True) -> np.ndarray:
     """Poses (H, 3) reached by body velocities (H, 3) from ``(0, 0, 0)``; ``theta`` wrapped unless ``wrap=False``."""
     u = np.asarray(velocities, dtype=float).reshape(-1, 3)
-    theta = np.concatenate([[0.0], np.cumsum(dt * u[:, 2])])
-    heading = theta[:-1] + 0.5 * dt * u[:, 2]
-    c, s = np.cos(heading), np.sin(heading)
-    step = dt * np.column_stack([c * u[:, 0] - s * u[:, 1], s * u[:, 0] + c * u[:, 1]])
-    poses = np.column_stack([np.cumsum(step, axis=0), theta[1:]])
+    # a few steps: Python floats are cheaper than numpy calls (same operations, in the same order)
+    half = 0.5 * dt
+    poses = []
+    x = y = theta = 0.0
+    for k, (vx, vy, w) in enumerate(u.tolist()):
+        heading = theta + half * w
+        c, s = math.cos(heading), math.sin(heading)
+        dx, dy, dtheta = dt * (c * vx - s * vy), dt * (s * vx + c * vy), dt * w
+        x, y, theta = (dx, dy, dtheta) if k == 0 else (x + dx, y + dy, theta + dtheta)
+        poses.append((x, y, theta))
+    out = np.array(poses, dtype=float).reshape(-1, 3)
     if wrap:
-        poses[:, 2] = wrap_angle(poses[:, 2])
-    return poses
+        out[:, 2] = wrap_angle(out[:, 2])
+    return out
 
 
 def waypoints_to_velocities(waypoints: np.ndarray, dt: float = WAYPOINT_DT) -> np.ndarray:
