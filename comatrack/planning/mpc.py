@@ -51,10 +51,10 @@ brake at the acceleration limits; both with ``success=False``. ``certify`` never
 
 from __future__ import annotations
 
-from typing import Any
-
+import math
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -433,29 +433,35 @@ def select_points_per_step(points: np.ndarray, dist: np.ndarray, count: int, max
     """:func:`select_points` for every step at once: ``dist`` (H, P) m -> indices (H, count) into
     ``points`` (P, 2), ``-1`` where a step has fewer eligible points. The same greedy choice (nearest
     first among the nearest ``8 * count`` within ``max_range``, each at least ``separation`` from those
-    already chosen), in ``count`` vectorised passes."""
+    already chosen; equal distances in index order): one sort of all steps, then a walk down each
+    step's order that stops once ``count`` are chosen (Python floats: a few dozen points)."""
     H, P = dist.shape
     chosen = np.full((H, count), -1, dtype=int)
-    if P == 0:
+    if P == 0 or count == 0:
         return chosen
     d = np.where(dist <= max_range, dist, np.inf)
     scan = min(8 * count, P)
     if scan < P:  # only the nearest few are candidates (bounds the work, as select_points does)
         kth = np.partition(dist, scan - 1, axis=1)[:, scan - 1:scan]
         d[dist > kth] = np.inf
-    rows = np.arange(H)
+    order, d_rows, pts = np.argsort(d, axis=1, kind="stable").tolist(), d.tolist(), points.tolist()
     sep2 = separation * separation
-    for m in range(count):
-        first = np.argmin(d, axis=1)
-        has = np.isfinite(d[rows, first])
-        if not has.any():
-            break
-        chosen[has, m] = first[has]
-        gap = points[None, :, :] - points[first][:, None, :]  # (H, P, 2)
-        near = np.einsum("hpc,hpc->hp", gap, gap) < sep2
-        near[rows, first] = True
-        d[near] = np.inf
-    return chosen
+    out = chosen.tolist()
+    for h in range(H):
+        row, picks = d_rows[h], []
+        for j in order[h]:
+            if not row[j] < math.inf:
+                break  # the rest are out of range (or not among the nearest few)
+            px, py = pts[j]
+            for qx, qy in picks:
+                if (px - qx) * (px - qx) + (py - qy) * (py - qy) < sep2:
+                    break  # too near one already chosen
+            else:
+                out[h][len(picks)] = j
+                picks.append((px, py))
+                if len(picks) == count:
+                    break
+    return np.array(out, dtype=int).reshape(H, count)
 
 
 def tunnel_aware_anchors(path: np.ndarray, row_step: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
