@@ -30,7 +30,8 @@ from .projection import LidarRefiner, box_bearings, fuse_views, ray_plane_point
 
 @dataclass(frozen=True)
 class LidarCluster:
-    """A run of consecutive lidar hits: points (K, 2) m in the robot frame and its ray indices (K,)."""
+    """A run of consecutive lidar hits: points (K, 2) m in the robot frame and its ray indices (K,)
+    (read-only views when made by :func:`cluster_scan`)."""
 
     points: np.ndarray
     indices: np.ndarray
@@ -80,11 +81,12 @@ def cluster_scan(ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray, jump
         in_front = np.all(behind | occluder, axis=0) & np.any(behind, axis=0)
     else:
         in_front = np.any(behind, axis=0)
-    out = []
-    for f, l, front in zip(first.tolist(), last.tolist(), in_front.tolist()):
-        rays = members[f:l + 1]
-        out.append((LidarCluster(pts[rays], keep[rays]), front))
-    return out
+    # gathered once: each cluster is a (read-only) slice of the hit rays in cluster order
+    points, indices = pts[members], keep[members]
+    points.setflags(write=False)
+    indices.setflags(write=False)
+    return [(LidarCluster(points[f:l + 1], indices[f:l + 1]), front)
+            for f, l, front in zip(first.tolist(), last.tolist(), in_front.tolist())]
 
 
 _PROJECTIONS: dict[bytes, tuple[list[list[float]], np.ndarray, np.ndarray]] = {}
