@@ -55,18 +55,28 @@ def rollout(velocities: np.ndarray, dt: float = WAYPOINT_DT, wrap: bool = True) 
 def waypoints_to_velocities(waypoints: np.ndarray, dt: float = WAYPOINT_DT) -> np.ndarray:
     """Body velocities (H, 3) that make :func:`rollout` pass exactly through ``waypoints`` (H, 3)."""
     w = np.asarray(waypoints, dtype=float).reshape(-1, 3)
-    prev = np.vstack([np.zeros(3), w[:-1]])
-    dtheta = np.asarray(wrap_angle(w[:, 2] - prev[:, 2]), dtype=float).reshape(-1)
-    heading = prev[:, 2] + 0.5 * dtheta
-    dp = (w[:, :2] - prev[:, :2]) / dt
-    c, s = np.cos(heading), np.sin(heading)
-    return np.column_stack([c * dp[:, 0] + s * dp[:, 1], -s * dp[:, 0] + c * dp[:, 1], dtheta / dt])
+    out = []
+    px = py = pt = 0.0
+    for x, y, theta in w.tolist():  # Python floats, as in rollout
+        dtheta = wrap_angle(theta - pt)
+        heading = pt + 0.5 * dtheta
+        dx, dy = (x - px) / dt, (y - py) / dt
+        c, s = math.cos(heading), math.sin(heading)
+        out.append((c * dx + s * dy, -s * dx + c * dy, dtheta / dt))
+        px, py, pt = x, y, theta
+    return np.array(out, dtype=float).reshape(-1, 3)
 
 
 def unwrap_headings(waypoints: np.ndarray) -> np.ndarray:
     """Headings (H,) of ``waypoints`` made continuous from the start heading 0 (rad)."""
-    theta = np.asarray(waypoints, dtype=float).reshape(-1, 3)[:, 2]
-    return np.cumsum(wrap_angle(np.diff(np.concatenate([[0.0], theta]))))
+    theta = np.asarray(waypoints, dtype=float).reshape(-1, 3)[:, 2].tolist()
+    out, previous, total = [], 0.0, 0.0
+    for k, t in enumerate(theta):
+        step = wrap_angle(t - previous)
+        total = step if k == 0 else total + step
+        out.append(total)
+        previous = t
+    return np.array(out, dtype=float)
 
 
 def brake_velocities(current: np.ndarray, horizon: int, dt: float = WAYPOINT_DT,
