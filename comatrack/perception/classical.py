@@ -107,9 +107,9 @@ def _projection(camera) -> tuple[list[list[float]], np.ndarray, np.ndarray]:
 
 
 class _ViewCues:
-    """One view's cues: the integral image of a skin mask (computed when first needed: a view no candidate
-    falls in costs nothing), mean Lab colours of boxes, and a fast projection of robot-frame cylinders to
-    clipped pixel boxes."""
+    """One view's cues: the integral image of a skin mask (computed when first needed, and only as far down
+    the view as the queries reach: a view no candidate falls in costs nothing), mean Lab colours of boxes,
+    and a fast projection of robot-frame cylinders to clipped pixel boxes."""
 
     def __init__(self, image: np.ndarray, camera, skin_tolerance: float) -> None:
         self.image = np.ascontiguousarray(image)
@@ -118,16 +118,25 @@ class _ViewCues:
         self._p, self.position, self.axis = _projection(camera)
         self._px, self._py = float(self.position[0]), float(self.position[1])
         self.width, self.height = camera.width, camera.height
+        self._skin_ii: np.ndarray | None = None
 
     @cached_property
     def skin_mask(self) -> np.ndarray:
         """Skin mask (H, W) uint8 of the view (computed on first use)."""
         return skin_image(self.image, self._skin_tolerance).astype(np.uint8)
 
-    @cached_property
-    def skin(self) -> np.ndarray:
-        """Integral image of :attr:`skin_mask` (computed on first use)."""
-        return cv2.integral(self.skin_mask)
+    def skin_integral(self, rows: int) -> np.ndarray:
+        """Integral image of the skin mask's top rows, at least ``rows`` of them (``rows + 1`` rows of
+        sums). The first query converts only the view's top part, down to a little below the query
+        (the skin cues, heads and the bands beside and above them, lie above the horizon); a query
+        lower down converts the whole view. A prefix sum, so the rows two such images share are equal."""
+        ii = self._skin_ii
+        if ii is None or rows >= ii.shape[0]:
+            band = self.height if ii is not None else min(self.height, max(rows + 8, self.height // 2))
+            mask = self.skin_mask if band >= self.height else \
+                skin_image(self.image[:band], self._skin_tolerance).astype(np.uint8)
+            ii = self._skin_ii = cv2.integral(mask)
+        return ii
 
     def sees(self, xy: np.ndarray, half_angle: float = np.radians(60.0)) -> bool:
         """Whether ``xy`` lies within ``half_angle`` of the optical axis (a cheap pre-test)."""
@@ -169,7 +178,7 @@ class _ViewCues:
         if box is None:
             return 0.0
         x0, y0, x1, y1 = self._bounds(box)
-        ii = self.skin
+        ii = self.skin_integral(y1)
         total = ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]
         return float(total) / max((x1 - x0) * (y1 - y0), 1)
 
