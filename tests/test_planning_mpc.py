@@ -352,6 +352,38 @@ def test_passthrough_filter() -> None:
     assert not plan.success and plan.source == "brake"
 
 
+def test_scalar_kinematics_equal_the_vectorised_formulas_bit_for_bit() -> None:
+    """rollout, waypoints_to_velocities, unwrap_headings and geometry.norm2 loop over Python floats; they
+    must give exactly what the array formulas of the model give (the MPC's certificates compare them)."""
+    from comatrack.geometry import norm2, wrap_angle
+    from comatrack.planning.kinematics import unwrap_headings
+
+    def rollout_arrays(u: np.ndarray, dt: float) -> np.ndarray:
+        theta = np.concatenate([[0.0], np.cumsum(dt * u[:, 2])])
+        heading = theta[:-1] + 0.5 * dt * u[:, 2]
+        c, s = np.cos(heading), np.sin(heading)
+        step = dt * np.column_stack([c * u[:, 0] - s * u[:, 1], s * u[:, 0] + c * u[:, 1]])
+        return np.column_stack([np.cumsum(step, axis=0), theta[1:]])
+
+    def inverse_arrays(w: np.ndarray, dt: float) -> np.ndarray:
+        prev = np.vstack([np.zeros(3), w[:-1]])
+        dtheta = np.asarray(wrap_angle(w[:, 2] - prev[:, 2]), dtype=float).reshape(-1)
+        heading = prev[:, 2] + 0.5 * dtheta
+        dp = (w[:, :2] - prev[:, :2]) / dt
+        c, s = np.cos(heading), np.sin(heading)
+        return np.column_stack([c * dp[:, 0] + s * dp[:, 1], -s * dp[:, 0] + c * dp[:, 1], dtheta / dt])
+
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        u = rng.normal(size=(int(rng.integers(1, 9)), 3)) * rng.uniform(0.1, 4.0)
+        w = rollout(u, 0.2)
+        assert np.array_equal(rollout(u, 0.2, wrap=False), rollout_arrays(u, 0.2))
+        assert np.array_equal(waypoints_to_velocities(w, 0.2), inverse_arrays(w, 0.2))
+        assert np.array_equal(unwrap_headings(w), np.cumsum(wrap_angle(np.diff(np.concatenate([[0.0], w[:, 2]])))))
+        x, y = (float(v) for v in rng.normal(size=2) * rng.uniform(0.01, 100.0))
+        assert norm2(x, y) == float(np.linalg.norm(np.array([x, y])))
+
+
 def test_vectorised_point_selection_matches_per_step_selection() -> None:
     from comatrack.planning.mpc import select_points, select_points_per_step
     rng = np.random.default_rng(4)
@@ -363,6 +395,12 @@ def test_vectorised_point_selection_matches_per_step_selection() -> None:
         for k in range(5):
             expected = select_points(points, dist[k], 4, 3.0, 0.3) if n else np.zeros(0, int)
             assert np.array_equal(chosen[k][chosen[k] >= 0], expected)
+    # equal distances go in index order; a point at another's spot is too near it
+    points = np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [2.0, 0.0]])
+    dist = np.linalg.norm(points[None] - np.zeros((2, 1, 2)), axis=2)
+    assert select_points_per_step(points, dist, 4, 3.0, 0.0).tolist() == [[0, 1, 2, 3]] * 2
+    assert select_points_per_step(points, dist, 4, 3.0, 0.3).tolist() == [[0, 2, 3, -1]] * 2
+    assert select_points_per_step(points, dist, 2, 1.5, 0.3).tolist() == [[0, 2]] * 2
 
 
 def finite_difference_jacobians(x: np.ndarray, u: np.ndarray, dt: float, eps: float = 1e-6):
