@@ -19,7 +19,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from comatrack.contract import VIEWS, Detection, Observation
+from comatrack.contract import VIEWS, CameraInfo, Detection, Observation
 from comatrack.geometry import norm2
 from comatrack.registry import register
 
@@ -92,7 +92,7 @@ def cluster_scan(ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray, jump
 _PROJECTIONS: dict[bytes, tuple[list[list[float]], np.ndarray, np.ndarray]] = {}
 
 
-def _projection(camera) -> tuple[list[list[float]], np.ndarray, np.ndarray]:
+def _projection(camera: CameraInfo) -> tuple[list[list[float]], np.ndarray, np.ndarray]:
     """A camera's robot-to-pixel matrix (3, 4) as nested lists, its floor position (2,) m and its optical
     axis on the floor (2,), unit; cached by calibration (the cameras stay fixed within an episode)."""
     key = camera.intrinsics.tobytes() + camera.extrinsics.tobytes()
