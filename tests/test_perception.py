@@ -339,6 +339,22 @@ def test_view_cues_mean_lab_is_the_box_mean_of_opencv_lab() -> None:
     assert cues.mean_lab(None) is None
 
 
+def test_view_cues_skin_fraction_is_the_same_from_the_top_band_and_the_whole_view() -> None:
+    """The skin integral image starts with the view's top part and grows to the whole view when a query
+    reaches lower; either way a box's skin fraction is its mask's mean."""
+    from comatrack.perception.appearance import skin_image
+    obs = render(_scene(SyntheticPerson(1.5, 0.0), SyntheticPerson(3.0, 0.8)))
+    image = np.asarray(obs.images["front"])
+    mask = skin_image(image).astype(float)
+    cues = _ViewCues(image, obs.cameras["front"], 0.022)
+    high, low = np.array([20.0, 2.0, 90.0, 30.0]), np.array([5.0, 20.0, 120.0, 95.0])  # low: across the band
+    assert cues.skin_fraction(high) == mask[2:30, 20:90].mean() > 0
+    assert cues.skin_integral(30).shape[0] < image.shape[0] + 1  # only the top band so far
+    assert cues.skin_fraction(low) == mask[20:95, 5:120].mean() > 0
+    assert cues.skin_integral(95).shape == (image.shape[0] + 1, image.shape[1] + 1)
+    assert cues.skin_fraction(high) == mask[2:30, 20:90].mean()
+
+
 # --- bad input ------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("factory", DETECTORS)
