@@ -79,10 +79,11 @@ def test_thrown_point_is_taken_without_cascade_and_rescue() -> None:
 
 # -- the clone in front steps back into view as the target goes behind it ---------------------------------
 def occluder_episode(seed: int, clone_tracked: bool = True) -> Episode:
-    """A clone walks 0.6 m in front of the target (first in view), 4 degrees off its line of sight. It is missed for two steps
-    (19-20); at step 21 the target goes behind it for 14 steps while the clone is seen again: its detection
-    lies on the target's bearing, within the rescue's range error of the target's track, and on the
-    clone's own (briefly coasting) prediction. With ``clone_tracked=False`` the clone is first seen at 21."""
+    """A clone walks 0.6 m in front of the target (first in view), 4 degrees off its line of sight. It is
+    missed for two steps (19-20); at step 21 the target goes behind it for 14 steps while the clone is seen
+    again: its detection lies within the rescue's bearing and range error of the target's track, and on
+    the clone's own (briefly coasting) prediction. With ``clone_tracked=False`` the clone is first seen
+    at 21."""
     rng = np.random.default_rng(seed)
     steps = 50
     look = appearance(rng)
