@@ -123,7 +123,11 @@ class _ViewCues:
     @cached_property
     def skin_mask(self) -> np.ndarray:
         """Skin mask (H, W) uint8 of the view (computed on first use)."""
-        return skin_image(self.image, self._skin_tolerance).astype(np.uint8)
+        return self._skin_rows(self.height)
+
+    def _skin_rows(self, rows: int) -> np.ndarray:
+        """Skin mask (rows, W) uint8 of the view's top ``rows`` rows."""
+        return skin_image(self.image[:rows], self._skin_tolerance).astype(np.uint8)
 
     def skin_integral(self, rows: int) -> np.ndarray:
         """Integral image of the skin mask's top rows, at least ``rows`` of them (``rows + 1`` rows of
@@ -133,8 +137,7 @@ class _ViewCues:
         ii = self._skin_ii
         if ii is None or rows >= ii.shape[0]:
             band = self.height if ii is not None else min(self.height, max(rows + 8, self.height // 2))
-            mask = self.skin_mask if band >= self.height else \
-                skin_image(self.image[:band], self._skin_tolerance).astype(np.uint8)
+            mask = self.skin_mask if band >= self.height else self._skin_rows(band)
             ii = self._skin_ii = cv2.integral(mask)
         return ii
 
@@ -147,7 +150,7 @@ class _ViewCues:
     def box(self, xy: np.ndarray, radius: float, z0: float, z1: float, lateral: float = 0.0) -> np.ndarray | None:
         """Clipped pixel box of a cylinder at ``xy`` (moved ``lateral`` m sideways as seen from the camera)."""
         dx, dy = float(xy[0]) - self._px, float(xy[1]) - self._py
-        dist = (dx * dx + dy * dy) ** 0.5
+        dist = (dx * dx + dy * dy) ** 0.5  # pow, not norm2's sqrt: they differ in the last bit, and so would boxes
         if dist < 1e-6:
             return None
         nx, ny = -dy / dist, dx / dist

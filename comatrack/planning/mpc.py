@@ -353,19 +353,24 @@ def moving_discs(obstacles: Obstacles, times: np.ndarray, config: MPCConfig) -> 
     return [opponent, target]
 
 
+def step_discs(obstacles: Obstacles, config: MPCConfig) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """:func:`moving_discs` at the horizon's steps ``k * dt``, k = 1..H (what one ``certify`` call uses)."""
+    return moving_discs(obstacles, np.arange(1, config.horizon + 1) * config.dt, config)
+
+
 def keepout_targets(obstacles: Obstacles, config: MPCConfig,
                     discs: list[tuple[np.ndarray, np.ndarray] | None] | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every keep-out disc the plan must respect, for the clearance check.
 
     Returns ``steps`` (K,) in 1..H, ``centres`` (K, 2) m, ``radii`` (K,) m: the opponent's and the
-    target's predicted discs (``discs``: their :func:`moving_discs` at the H steps, if already computed)
+    target's predicted discs (``discs``: their :func:`step_discs`, if already computed)
     and each obstacle point within ``obstacle_range`` of the origin plus the distance the plan can travel.
     """
     H = config.horizon
     steps_all = np.arange(1, H + 1)
     steps, centres, radii = [], [], []
-    for disc in moving_discs(obstacles, steps_all * config.dt, config) if discs is None else discs:
+    for disc in step_discs(obstacles, config) if discs is None else discs:
         if disc is not None:
             steps.append(steps_all)
             centres.append(disc[0])
@@ -719,7 +724,7 @@ class MPCSafetyFilter:
     def _call_data(self, waypoints: np.ndarray, state: RobotState, obstacles: Obstacles,
                    discs: list[tuple[np.ndarray, np.ndarray] | None] | None = None) -> _CallData:
         """What every SQP iterate of one call shares: the proposal, the current velocity, the opponent's
-        and the target's rows (``discs``: their :func:`moving_discs`, if already computed) and the usable
+        and the target's rows (``discs``: their :func:`step_discs`, if already computed) and the usable
         obstacle points."""
         cfg = self.config
         H = cfg.horizon
@@ -731,9 +736,7 @@ class MPCSafetyFilter:
         centres = np.zeros((R, 2))
         radii = np.zeros(R)
         active = np.zeros(R, dtype=bool)
-        if discs is None:
-            discs = moving_discs(obstacles, np.arange(1, H + 1) * cfg.dt, cfg)
-        for offset, disc in enumerate(discs):
+        for offset, disc in enumerate(step_discs(obstacles, cfg) if discs is None else discs):
             if disc is not None:
                 rows = self._step_rows + offset
                 centres[rows], radii[rows], active[rows] = disc[0], disc[1] + cfg.backoff, True
@@ -849,7 +852,7 @@ class MPCSafetyFilter:
         target = obstacles.target
         if target is not None and not (np.all(np.isfinite(target.position)) and np.all(np.isfinite(target.velocity))):
             return None, {"reason": "target belief is not finite", "iterations": 0}
-        discs = moving_discs(obstacles, np.arange(1, cfg.horizon + 1) * cfg.dt, cfg)
+        discs = step_discs(obstacles, cfg)
         steps, centres, radii = keepout_targets(obstacles, cfg, discs)
         call = self._call_data(w, state, obstacles, discs)
         info: dict = {"iterations": 0, "solve_time": 0.0}
