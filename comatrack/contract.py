@@ -43,6 +43,24 @@ SEG_ROBOT_BASE: int = 2000
 Person indices are shuffled per episode, so a mask never reveals which person is the target."""
 
 
+_INVERSES: dict[tuple[str, tuple[int, ...], bytes], np.ndarray] = {}
+
+
+def _inverse_transposed(matrix: np.ndarray) -> np.ndarray:
+    """``np.linalg.inv(matrix).T``, read-only, cached by the matrix's contents (a camera's intrinsics stay
+    fixed within an episode, while each observation builds its own :class:`CameraInfo`)."""
+    matrix = np.asarray(matrix)
+    key = (matrix.dtype.str, matrix.shape, matrix.tobytes())
+    found = _INVERSES.get(key)
+    if found is None:
+        if len(_INVERSES) >= 64:
+            _INVERSES.clear()
+        found = np.linalg.inv(matrix).T
+        found.setflags(write=False)
+        _INVERSES[key] = found
+    return found
+
+
 @dataclass(frozen=True)
 class CameraInfo:
     """A pinhole camera rigidly mounted on the robot.
@@ -71,7 +89,7 @@ class CameraInfo:
         """Unit rays (N, 3) in the robot frame through pixels (N, 2)."""
         pixels = np.atleast_2d(np.asarray(pixels, dtype=float))
         homogeneous = np.column_stack([pixels, np.ones(len(pixels))])
-        rays_cam = homogeneous @ np.linalg.inv(self.intrinsics).T
+        rays_cam = homogeneous @ _inverse_transposed(self.intrinsics)
         rays = rays_cam @ self.extrinsics[:3, :3].T
         return rays / np.linalg.norm(rays, axis=1, keepdims=True)
 

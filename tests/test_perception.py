@@ -43,6 +43,18 @@ def test_floor_point_round_trips_through_camera_model(view: str) -> None:
         np.testing.assert_allclose(back, point[:2], atol=1e-9)
 
 
+def test_pixel_rays_follow_each_cameras_own_intrinsics() -> None:
+    # the inverse intrinsics are cached by value: a camera with other intrinsics must not get stale rays
+    camera = CAMERAS["front"]
+    zoomed = dataclasses.replace(camera, intrinsics=camera.intrinsics * np.array([[2.0], [2.0], [1.0]]))
+    pixels = np.random.default_rng(0).uniform([0, 0], [camera.width, camera.height], (50, 2))
+    for cam in (camera, zoomed, camera):
+        homogeneous = np.column_stack([pixels, np.ones(len(pixels))])
+        rays = homogeneous @ np.linalg.inv(cam.intrinsics).T @ cam.extrinsics[:3, :3].T
+        np.testing.assert_array_equal(cam.pixel_rays(pixels), rays / np.linalg.norm(rays, axis=1, keepdims=True))
+    assert not np.allclose(camera.pixel_rays(pixels), zoomed.pixel_rays(pixels))
+
+
 def test_pixel_above_horizon_has_no_floor_point() -> None:
     camera = CAMERAS["front"]
     assert floor_point(camera, np.array([64.0, 10.0])) is None

@@ -103,9 +103,12 @@ def _decode_reference(heat, size, offset, threshold, max_per_image=16, nms_iou=0
 
 
 @pytest.mark.parametrize("threshold", [0.05, 0.99])  # every image at the cap of 16; some under it
-def test_decode_matches_a_peak_by_peak_reference(threshold: float) -> None:
+@pytest.mark.parametrize("ties", [False, True])  # True: plateaus of equal scores, each cell of one a peak
+def test_decode_matches_a_peak_by_peak_reference(threshold: float, ties: bool) -> None:
     rng = torch.Generator().manual_seed(1)
     heat, size = 2 * torch.randn(5, 2, 24, 32, generator=rng), torch.randn(5, 2, 24, 32, generator=rng)
+    if ties:
+        heat = torch.round(heat)
     heat[3] = -9.0  # an image without peaks between others
     offset = torch.rand(5, 2, 24, 32, generator=rng) - 0.5
     got, want = decode(heat, size, offset, threshold), _decode_reference(heat, size, offset, threshold)

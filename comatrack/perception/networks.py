@@ -178,19 +178,19 @@ def decode(heat: torch.Tensor, size: torch.Tensor, offset: torch.Tensor, thresho
     """
     prob = torch.sigmoid(heat)
     best, cls = prob.max(dim=1)  # (B, h, w)
-    peaks = (best == F.max_pool2d(best[:, None], 3, 1, 1)[:, 0]) & (best >= threshold)
-    bs, ys, xs = torch.nonzero(peaks, as_tuple=True)  # row-major: by image, then y, then x
+    best = best.numpy()
+    bs, ys, xs = _peaks(best, threshold)  # row-major: by image, then y, then x
     # one gather and one conversion for every peak of the batch (the per-peak tensor reads dominated)
     scores = best[bs, ys, xs]
-    classes = cls[bs, ys, xs].numpy()
-    half = torch.exp(size[bs, :, ys, xs].clamp(-3, 4)).numpy().astype(float) * (stride / 2)  # (K, 2) w/2, h/2
-    centre = (np.column_stack([xs.numpy(), ys.numpy()]) + 0.5 + offset[bs, :, ys, xs].numpy().astype(float)) * stride
-    boxes = np.concatenate([centre - half, centre + half], axis=1)  # (K, 4)
-    image_of = bs.numpy()
+    classes = cls.numpy()[bs, ys, xs]
+    half = torch.exp(torch.from_numpy(size.numpy()[bs, :, ys, xs]).clamp(-3, 4)).numpy().astype(float) * (stride / 2)
+    centre = (np.column_stack([xs, ys]) + 0.5 + offset.numpy()[bs, :, ys, xs].astype(float)) * stride
+    boxes = np.concatenate([centre - half, centre + half], axis=1)  # (K, 4) x0, y0, x1, y1
     results = []
     for b in range(heat.shape[0]):
-        rows = np.flatnonzero(image_of == b)
-        order = rows[torch.argsort(scores[rows], descending=True)[:max_per_image].numpy()] if rows.size else rows
+        rows = np.flatnonzero(bs == b)
+        order = rows[torch.argsort(torch.from_numpy(scores[rows]), descending=True)[:max_per_image].numpy()] \
+            if rows.size else rows
         dets = []
         for k in order.tolist():
             box = boxes[k]
@@ -198,6 +198,23 @@ def decode(heat: torch.Tensor, size: torch.Tensor, offset: torch.Tensor, thresho
                 dets.append((box, float(scores[k]), int(classes[k])))
         results.append(dets)
     return results
+
+
+def _peaks(best: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Indices ``(b, y, x)`` (K,) each, row-major, of the cells of ``best`` (B, h, w) that reach ``threshold``
+    and are the maximum of their 3x3 neighbourhood (outside the map counts as -inf): the peaks of a
+    3x3 max-pool, tested only at the few cells above the threshold."""
+    bs, ys, xs = np.nonzero(best >= threshold)
+    if bs.size == 0:
+        return bs, ys, xs
+    padded = np.full((best.shape[0], best.shape[1] + 2, best.shape[2] + 2), -np.inf, dtype=best.dtype)
+    padded[:, 1:-1, 1:-1] = best
+    centre = best[bs, ys, xs]
+    keep = np.ones(bs.size, dtype=bool)
+    for dy in range(3):
+        for dx in range(3):
+            keep &= padded[bs, ys + dy, xs + dx] <= centre
+    return bs[keep], ys[keep], xs[keep]
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
