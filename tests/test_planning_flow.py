@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from comatrack.contract import OpponentBelief, ProposerInput, TargetBelief
-from comatrack.planning.condition import ConditionConfig, condition_dim, encode_condition, lidar_sectors
+from comatrack.planning.condition import (ConditionConfig, _belief_features, condition_dim, encode_condition,
+                                         lidar_sectors)
 from comatrack.planning.flow_matching import ConditionalFlowMatcher, euler_sample, stochastic_sample, time_grid
 from comatrack.planning.flow_model import FlowModelConfig, FlowWaypointModel, load_checkpoint, save_checkpoint
 from comatrack.planning.flow_proposer import FlowProposer, FlowProposerConfig
@@ -193,6 +194,26 @@ def test_condition_layout_and_bad_input() -> None:
     nan_belief = TargetBelief(np.array([np.nan, 0.0]), np.zeros(2), np.eye(4), True, 0, 1.0)
     with pytest.raises(ValueError, match=r"window\[1\]\.position"):
         encode_condition(inputs(window=(belief(), nan_belief)), config)
+
+
+def test_condition_window_equals_the_per_belief_features_bit_for_bit() -> None:
+    # the window is encoded from one array per field; each slot must equal its belief's own row
+    rng = np.random.default_rng(4)
+    config = ConditionConfig(window=8, max_steps_since_seen=30)
+    for _ in range(200):
+        n = int(rng.integers(1, 12))
+        window = tuple(TargetBelief(rng.normal(0, 3, 2), rng.normal(0, 1, 2),
+                                    rng.normal(0, 0.3, (4, 4)) if rng.random() < 0.8 else rng.normal(0, 0.3, (2, 2)),
+                                    bool(rng.random() < 0.5), int(rng.integers(-3, 60)), float(rng.random()))
+                       for _ in range(n))  # random covariances: negative diagonals give a std of 0
+        slots = encode_condition(inputs(window=window), config)[:80].reshape(8, 10)
+        kept = window[-8:]
+        want = np.array([_belief_features(b, n - len(kept) + i, config) for i, b in enumerate(kept)])
+        assert np.array_equal(slots[8 - len(kept):], want.astype(np.float32))
+        assert np.all(slots[:8 - len(kept)] == 0)
+    odd = TargetBelief(np.array([[1.0], [2.0]]), np.zeros(2), np.eye(4), True, 0, 1.0)  # (2, 1) position
+    slots = encode_condition(inputs(window=(belief(), odd)), config)[:80].reshape(8, 10)
+    assert np.array_equal(slots[7], _belief_features(odd, 1, config).astype(np.float32))
 
 
 def test_flow_proposer_registry_seed_and_safe_plan_on_bad_input(tmp_path) -> None:

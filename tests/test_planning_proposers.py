@@ -13,7 +13,7 @@ from comatrack.planning.flow_model import FlowModelConfig, FlowWaypointModel
 from comatrack.planning.flow_proposer import FlowProposer, FlowProposerConfig
 from comatrack.planning.ibvs import IBVSConfig, IBVSProposer
 from comatrack.planning.pursuit import PursuitConfig, PursuitProposer
-from comatrack.planning.sight import segments_blocked, wall_segments
+from comatrack.planning.sight import point_segment_distance, segments_blocked, wall_end_points, wall_segments
 from comatrack.registry import build
 
 
@@ -95,6 +95,19 @@ def test_walls_join_neighbouring_returns_and_block_sight_between_rays() -> None:
     # the target's own returns are not a wall
     body = scan([((2.0, -0.2), (2.0, 0.2))])
     assert len(wall_segments(body, ANGLES, 8.0, ignore=np.array([2.0, 0.0]), ignore_radius=0.45)) == 0
+
+
+def test_wall_end_points_hold_every_end_point_and_list_a_chains_joints_once() -> None:
+    walls = wall_segments(scan([((1.0, -3.0), (1.0, 0.3)), ((3.0, 1.0), (5.0, 1.0))]), ANGLES, 8.0)
+    points = wall_end_points(walls)
+    assert {tuple(p) for p in points} == {tuple(p) for p in walls.reshape(-1, 2)}
+    assert len(points) == len(np.unique(walls.reshape(-1, 2), axis=0))  # chains: each joint once
+    # the clearance test: a segment passing 0.1 m from a wall's end point, no wall crossed
+    end = walls[np.argmax(walls[:, 1, 1]), 1]  # the upper end of the wall at x = 1
+    start, stop = end + np.array([-0.1, 0.5]), end + np.array([-0.1, -0.5])
+    assert np.isclose(point_segment_distance(end[None], start[None], stop[None])[0, 0], 0.1)
+    assert segments_blocked(start[None], stop[None], walls, clearance=0.15)[0]
+    assert not segments_blocked(start[None], stop[None], walls, clearance=0.05)[0]
 
 
 def test_pursuit_heads_for_a_view_past_the_wall_that_hides_the_target() -> None:

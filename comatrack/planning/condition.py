@@ -73,6 +73,33 @@ def _belief_features(belief: TargetBelief, index: int, config: ConditionConfig) 
     return np.concatenate([[1.0], pos, vel, std, [float(bool(belief.visible)), seen, conf]])
 
 
+def _window_features(window: list[TargetBelief], first: int, config: ConditionConfig) -> np.ndarray:
+    """Features (len(window), BELIEF_FEATURES) of consecutive beliefs, the first at window index ``first``:
+    the rows of :func:`_belief_features`, from one array per field instead of a dozen small ones per
+    belief. Fields of an unusual shape, or not finite, go through :func:`_belief_features`, which says
+    which one is wrong."""
+    n = len(window)
+    try:
+        pos = np.array([b.position for b in window], dtype=float)
+        vel = np.array([b.velocity for b in window], dtype=float)
+        cov = np.array([b.covariance for b in window], dtype=float)
+        conf = np.array([b.identity_confidence for b in window], dtype=float)
+    except (ValueError, TypeError):  # ragged or not numeric
+        pos = None
+    if (pos is None or pos.shape != (n, 2) or vel.shape != (n, 2) or cov.shape not in ((n, 2, 2), (n, 4, 4))
+            or conf.shape != (n,) or not (np.isfinite(pos).all() and np.isfinite(vel).all()
+                                          and np.isfinite(cov).all() and np.isfinite(conf).all())):
+        return np.array([_belief_features(b, first + i, config) for i, b in enumerate(window)]).reshape(n, -1)
+    out = np.empty((n, BELIEF_FEATURES))
+    out[:, 0] = 1.0
+    out[:, 1:3], out[:, 3:5] = pos, vel
+    out[:, 5:7] = np.sqrt(np.maximum(cov[:, [0, 1], [0, 1]], 0.0))
+    out[:, 7] = [float(bool(b.visible)) for b in window]
+    out[:, 8] = [min(max(int(b.steps_since_seen), 0) / config.max_steps_since_seen, 1.0) for b in window]
+    out[:, 9] = conf
+    return out
+
+
 def _opponent_features(opponent: OpponentBelief | None) -> np.ndarray:
     if opponent is None:
         return np.zeros(OPPONENT_FEATURES)
@@ -106,8 +133,8 @@ def encode_condition(inputs: ProposerInput, config: ConditionConfig = ConditionC
     window = list(inputs.window)[-config.window:]
     slots = np.zeros((config.window, BELIEF_FEATURES))
     offset = config.window - len(window)
-    for i, belief in enumerate(window):
-        slots[offset + i] = _belief_features(belief, len(inputs.window) - len(window) + i, config)
+    if window:
+        slots[offset:] = _window_features(window, len(inputs.window) - len(window), config)
     lidar = lidar_sectors(inputs.lidar, inputs.lidar_angles, float(inputs.lidar_max_range), config.lidar_bins)
     return np.concatenate([slots.reshape(-1), _opponent_features(inputs.opponent), lidar]).astype(np.float32)
 

@@ -54,11 +54,20 @@ def segments_blocked(starts: np.ndarray, ends: np.ndarray, walls: np.ndarray, cl
     crossing = (np.abs(cross) > 1e-12) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
     blocked = crossing.any(axis=1)
     open_rows = np.flatnonzero(~blocked)
-    if clearance > 0 and len(open_rows):  # only segments no wall crosses; each shared end point once
-        ends_of_walls = np.unique(walls.reshape(-1, 2), axis=0)
-        near = point_segment_distance(ends_of_walls, starts[open_rows], ends[open_rows]).min(axis=1) < clearance
+    if clearance > 0 and len(open_rows):  # only segments no wall crosses
+        near = point_segment_distance(wall_end_points(walls), starts[open_rows], ends[open_rows]).min(axis=1) < clearance
         blocked[open_rows] = near
     return blocked
+
+
+def wall_end_points(walls: np.ndarray) -> np.ndarray:
+    """The end points (P, 2) of wall segments (S, 2, 2): every start, and every end that is not the next
+    segment's start (the joints of a chain of :func:`wall_segments`, which wraps around, listed once).
+    Every end point is there, so a minimum distance over them is that over all end points; ``np.unique``
+    on rows would cost several times more."""
+    starts, ends = walls[:, 0], walls[:, 1]
+    shared = (ends == np.roll(starts, -1, axis=0)).all(axis=1)
+    return np.concatenate([starts, ends[~shared]])
 
 
 def point_segment_distance(points: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
