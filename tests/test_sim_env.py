@@ -1,5 +1,7 @@
 """Gymnasium and PettingZoo environments, determinism, action handling, the expert and gt-servo."""
 
+import warnings
+
 import gymnasium
 import numpy as np
 import pytest
@@ -16,7 +18,10 @@ from comatrack.sim.env import TrackEnv
 def test_check_env(stt_episode):
     env = gymnasium.make("comatrack/Track-v0", suite="stt", split="val", episodes=[stt_episode],
                          image_size=(48, 32), max_steps=30)
-    check_env(env.unwrapped, skip_render_check=True)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped, skip_render_check=True)
+    assert not [str(w.message) for w in caught if "Box observation space" in str(w.message)]  # finite bounds
     env.close()
 
 

@@ -41,16 +41,37 @@ def validate_action(action: Any) -> np.ndarray:
     return np.clip(array, -1.0, 1.0)
 
 
+ODOMETRY_LIMIT = 1.0e4
+"""Bound (m) on the odometry's x and y: the odometry frame starts at the robot, and an episode spans tens
+of metres (its heading is wrapped to [-pi, pi])."""
+FOCAL_LIMIT = 1.0e6
+"""Bound (px) on the intrinsics' entries (all >= 0): a 4096 px image over a 0.5 degree field of view."""
+MOUNT_LIMIT = 100.0
+"""Bound (m) on a camera's offset from the robot in the extrinsics."""
+
+
+def _extrinsics_space() -> spaces.Box:
+    """Four camera poses (4, 4, 4): rotation entries in [-1, 1] (plus rounding), offsets within
+    ``MOUNT_LIMIT``, the bottom row (0, 0, 0, 1) within [0, 1]."""
+    low, high = np.zeros((4, 4)), np.ones((4, 4))
+    low[:3, :3], high[:3, :3] = -1.0 - 1e-6, 1.0 + 1e-6
+    low[:3, 3], high[:3, 3] = -MOUNT_LIMIT, MOUNT_LIMIT
+    return spaces.Box(np.tile(low, (4, 1, 1)), np.tile(high, (4, 1, 1)), dtype=np.float64)
+
+
 def observation_space(config: SimConfig, observe_segmentation: bool) -> spaces.Dict:
+    """The observation dict's space; every bound finite (see ``ODOMETRY_LIMIT``, ``FOCAL_LIMIT`` and
+    ``MOUNT_LIMIT``)."""
     cam, lidar = config.camera, config.lidar
+    odometry = np.array([ODOMETRY_LIMIT, ODOMETRY_LIMIT, np.pi])
     entries: dict[str, spaces.Space] = {
         "rgb": spaces.Box(0, 255, (4, cam.height, cam.width, 3), np.uint8),
         "lidar": spaces.Box(0.0, lidar.max_range, (lidar.rays,), np.float32),
         "lidar_angles": spaces.Box(-np.pi, np.pi, (lidar.rays,), np.float32),
-        "lidar_max_range": spaces.Box(0.0, np.inf, (1,), np.float32),
-        "odometry": spaces.Box(-np.inf, np.inf, (3,), np.float64),
-        "intrinsics": spaces.Box(-np.inf, np.inf, (4, 3, 3), np.float64),
-        "extrinsics": spaces.Box(-np.inf, np.inf, (4, 4, 4), np.float64),
+        "lidar_max_range": spaces.Box(0.0, lidar.max_range, (1,), np.float32),
+        "odometry": spaces.Box(-odometry, odometry, dtype=np.float64),
+        "intrinsics": spaces.Box(0.0, FOCAL_LIMIT, (4, 3, 3), np.float64),
+        "extrinsics": _extrinsics_space(),
         "image_size": spaces.Box(1, 4096, (2,), np.int64),
         "instruction": spaces.Text(max_length=400, min_length=0, charset=TEXT_CHARSET),
     }
