@@ -183,7 +183,8 @@ def decode(heat: torch.Tensor, size: torch.Tensor, offset: torch.Tensor, thresho
     # one gather and one conversion for every peak of the batch (the per-peak tensor reads dominated)
     scores = best[bs, ys, xs]
     classes = cls.numpy()[bs, ys, xs]
-    half = torch.exp(torch.from_numpy(size.numpy()[bs, :, ys, xs]).clamp(-3, 4)).numpy().astype(float) * (stride / 2)
+    log_size = torch.from_numpy(size.numpy()[bs, :, ys, xs])  # (K, 2) log(w / stride), log(h / stride)
+    half = torch.exp(log_size.clamp(-3, 4)).numpy().astype(float) * (stride / 2)  # (K, 2) w/2, h/2
     centre = (np.column_stack([xs, ys]) + 0.5 + offset.numpy()[bs, :, ys, xs].astype(float)) * stride
     boxes = np.concatenate([centre - half, centre + half], axis=1)  # (K, 4) x0, y0, x1, y1
     results = []

@@ -55,8 +55,8 @@ def segments_blocked(starts: np.ndarray, ends: np.ndarray, walls: np.ndarray, cl
     blocked = crossing.any(axis=1)
     open_rows = np.flatnonzero(~blocked)
     if clearance > 0 and len(open_rows):  # only segments no wall crosses
-        near = point_segment_distance(wall_end_points(walls), starts[open_rows], ends[open_rows]).min(axis=1) < clearance
-        blocked[open_rows] = near
+        gaps = point_segment_distance(wall_end_points(walls), starts[open_rows], ends[open_rows])
+        blocked[open_rows] = gaps.min(axis=1) < clearance
     return blocked
 
 
