@@ -1,5 +1,5 @@
 """The ``comatrack`` command line: ``bench``, ``ablate``, ``episodes generate``, ``video``, ``report``,
-``eval-perception``, ``train-perception``, ``collect`` and ``train sft``."""
+``compare``, ``eval-perception``, ``train-perception``, ``collect`` and ``train sft``."""
 
 from __future__ import annotations
 
@@ -88,6 +88,13 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _compare(args: argparse.Namespace) -> int:
+    from comatrack.sim.compare import compare_folders
+
+    print(compare_folders(args.base, args.new).markdown(args.base, args.new), end="")
+    return 0
+
+
 def _episode_source(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--suite", required=True, help=SUITE_HELP)
     parser.add_argument("--split", default="test", choices=["train", "val", "test"])
@@ -156,6 +163,10 @@ def build_parser() -> argparse.ArgumentParser:
     report = sub.add_parser("report", help="one Markdown table from the summary.json of bench runs")
     report.add_argument("runs", nargs="+", help="bench output folders")
     report.set_defaults(run=_report)
+    compare = sub.add_parser("compare", help="two bench runs episode by episode: gained, lost, exact McNemar test")
+    compare.add_argument("base", help="bench output folder of the reference run")
+    compare.add_argument("new", help="bench output folder of the run compared with it")
+    compare.set_defaults(run=_compare)
     return parser
 
 

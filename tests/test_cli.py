@@ -170,3 +170,42 @@ def test_spawned_bench_workers_run_torch_on_one_thread_whatever_omp_num_threads_
     assert [r["torch_cpu_capability"] for r in records] == [capability] * len(records)
     assert json.loads((tmp_path / "run" / "summary.json").read_text())["environment"]["torch_cpu_capability"] \
         == capability
+
+
+def _record(index: int, success: bool, episode_hash: str = "h", following: int = 50, policy: str = "p") -> dict:
+    return {"episode_index": index, "episode_hash": f"{episode_hash}{index}", "success": success,
+            "collision": False, "lost": not success, "steps": 100, "following_steps": following,
+            "end_reason": "target_stopped" if success else "lost", "robot_contact": False,
+            "scene_contact_steps": 0, "reference_length": 100, "wall_time_s": len(policy) + index, "policy": policy}
+
+
+def test_compare_pairs_episodes_by_content_and_tests_the_discordant_ones(tmp_path, capsys):
+    from comatrack.sim.compare import compare_runs
+
+    base = [_record(i, i < 6) for i in range(10)]
+    new = [_record(i, i < 6, policy="other") for i in range(10)]
+    for i in (0, 1, 2, 3):  # four lost, one gained, one changed without changing success
+        new[i] = _record(i, False)
+    new[8] = _record(8, True)
+    new[9] = _record(9, False, following=70)
+    new.append(_record(10, True))  # not in the base run
+    new[5] = _record(5, True, episode_hash="other")  # other episode content at index 5: not paired
+    result = compare_runs(base, new)
+    assert result.episodes == 9 and result.unpaired == 3
+    assert result.lost == (0, 1, 2, 3) and result.gained == (8,)
+    assert result.unchanged == 3  # 4, 6, 7: their policy labels and wall times differ, which are not outcomes
+    assert result.p_value == pytest.approx(0.375)  # two-sided binomial: P(X <= 1 or X >= 4 | 5, 1/2) = 12/32
+    assert result.base["SR"] == pytest.approx(500 / 9) and result.new["SR"] == pytest.approx(200 / 9)
+    identical = compare_runs(base, base)
+    assert identical.gained == identical.lost == () and identical.p_value == 1.0 and identical.unchanged == 10
+    with pytest.raises(ValueError, match="share no episode"):
+        compare_runs(base, [_record(0, True, episode_hash="x")])
+    for name, records in (("a", base), ("b", new)):
+        (tmp_path / name).mkdir()
+        lines = [json.dumps(r) for r in records] + ['{"episode_index": 3, "succ']  # a line cut short
+        (tmp_path / name / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b")]) == 0
+    out = capsys.readouterr().out
+    assert ": 4 (0, 1, 2, 3)" in out and ": 1 (8)" in out and "p = 0.375" in out  # the cut line skipped
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "missing")]) == 2
+    assert "does not exist" in capsys.readouterr().err

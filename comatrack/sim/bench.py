@@ -203,23 +203,26 @@ def _worker_run(index: int) -> dict[str, Any]:
     return record
 
 
-def _done(path: Path, fingerprints: list[str], policy: str) -> dict[int, dict[str, Any]]:
-    """Records of ``path`` that belong to this run: same episode content at the same index, same policy."""
-    done: dict[int, dict[str, Any]] = {}
+def read_records(path: Path) -> list[dict[str, Any]]:
+    """The records of an ``episodes.jsonl`` (``episode_index`` as an int); a line cut short by an
+    interruption is skipped, and none at all when the file does not exist."""
+    records = []
     if path.exists():
         for line in path.read_text().splitlines():
-            line = line.strip()
-            if not line:
-                continue
             try:
                 record = json.loads(line)
-                index = int(record["episode_index"])
-            except (json.JSONDecodeError, KeyError, ValueError):
-                continue  # a line cut short by an interruption: rerun that episode
-            if (0 <= index < len(fingerprints) and record.get("episode_hash") == fingerprints[index]
-                    and record.get("policy") == policy):
-                done[index] = record
-    return done
+                record["episode_index"] = int(record["episode_index"])
+            except (json.JSONDecodeError, KeyError, ValueError, TypeError):
+                continue  # blank, or cut short: that episode is run again
+            records.append(record)
+    return records
+
+
+def _done(path: Path, fingerprints: list[str], policy: str) -> dict[int, dict[str, Any]]:
+    """Records of ``path`` that belong to this run: same episode content at the same index, same policy."""
+    return {r["episode_index"]: r for r in read_records(path)
+            if 0 <= r["episode_index"] < len(fingerprints) and r.get("episode_hash") == fingerprints[r["episode_index"]]
+            and r.get("policy") == policy}
 
 
 def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
@@ -359,12 +362,15 @@ def write_summary(config: BenchConfig, records: list[dict[str, Any]], out: Path)
     return summary
 
 
+def interval_cell(summary: dict[str, Any], key: str) -> str:
+    """``"value [low, high]"`` of a metric of :func:`~comatrack.sim.metrics.summarize` (one decimal)."""
+    low, high = summary[f"{key}_ci"]
+    return f"{summary[key]:.1f} [{low:.1f}, {high:.1f}]"
+
+
 def summary_table(summaries: list[dict[str, Any]]) -> str:
     """A Markdown table of summaries (one row each) with 95 % intervals."""
-    def cell(s: dict[str, Any], key: str) -> str:
-        low, high = s[f"{key}_ci"]
-        return f"{s[key]:.1f} [{low:.1f}, {high:.1f}]"
-
+    cell = interval_cell
     lines = ["| suite | split | policy | episodes | SR | TR | CR | scene contact | robot contact |",
              "|---|---|---|---:|---|---|---|---:|---:|"]
     for s in summaries:
