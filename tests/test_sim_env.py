@@ -143,3 +143,23 @@ def test_competitive_opponent_policy_is_called(duel_episode):
         env.step(np.zeros(3))
     assert len(calls) == 3 and not np.allclose(env.sim.robots["opponent"].pose, start)
     env.close()
+
+
+def test_expert_view_goals_keep_a_person_out_of_the_line_of_sight(dt_episode):
+    from comatrack.sim.expert import ExpertConfig
+
+    env = TrackEnv(suite="dt", split="val", episodes=[dt_episode], sensors="none")
+    env.reset(seed=0)
+    plain, view = env.expert(), env.expert(config=ExpertConfig(view_goals=True))
+    for _ in range(40):  # walk a while, so the target has a trail to stand on
+        env.step(plain.act().action)
+    target = env.sim.target.position
+    goal = plain.goal()
+    assert np.array_equal(view.goal(), goal) or not view._sees_target(goal)  # same goal while it sees
+    blocker = env.sim.walkers[1]
+    blocker.position = 0.5 * (goal + target)  # a distractor steps into the line of sight
+    assert np.array_equal(plain.goal(), goal) and plain._sees_target(goal)  # the plain expert ignores people
+    moved = view.goal()
+    assert not view._sees_target(goal) and view._sees_target(moved)
+    assert 0.9 < np.linalg.norm(moved - target) < 2.5  # still in the success band, beside or nearer
+    env.close()

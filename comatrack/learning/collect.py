@@ -81,6 +81,8 @@ class CollectArgs:
     """policy (preset or config file) that drives with probability beta; empty: the expert always drives"""
     beta: float = 0.5
     """probability per step that the DAgger policy drives"""
+    expert_view_goals: bool = False
+    """label with the expert's ``view_goals`` (see :class:`~comatrack.sim.expert.ExpertConfig`)"""
     max_steps: int = 0
     """cap on steps per episode (0: the episode's own cap)"""
     shard_size: int = 4096
@@ -158,6 +160,7 @@ class _ShardWriter:
 def collect(args: CollectArgs) -> dict[str, Any]:
     """Run the collection; returns the manifest (also written to ``args.out/manifest.json``)."""
     from comatrack.sim import TrackEnv
+    from comatrack.sim.expert import ExpertConfig
 
     suites = [s.strip() for s in args.suite.split(",") if s.strip()]
     for suite in suites:
@@ -189,7 +192,7 @@ def collect(args: CollectArgs) -> dict[str, Any]:
             envs[suite] = TrackEnv(suite=suite, split=args.split, episodes=[episode], sensors="all")
         env = envs[suite]
         obs, _ = env.reset(options={"episode": episode})
-        expert = env.expert()
+        expert = env.expert(config=ExpertConfig(view_goals=args.expert_view_goals))
         coin = np.random.default_rng([int(args.seed), 0xDA66, job])
         policy.reset(episode.instruction)
         cap = args.max_steps or episode.max_steps
@@ -282,6 +285,7 @@ _DOCS = {"out": "folder for the shards and the manifest", "suite": "suite(s), co
          "perception": "preset/config whose perception and memory build the conditions",
          "dagger_policy": "policy that drives with probability --beta (expert labels)",
          "beta": "DAgger probability per step", "max_steps": "cap on steps per episode (0: none)",
+         "expert_view_goals": "label with the expert that keeps people out of its line of sight",
          "shard_size": "samples per shard", "threads": "torch CPU threads", "quiet": "no progress bar"}
 
 

@@ -40,9 +40,15 @@ class PolicySpec:
     observe_segmentation: bool = False
 
 
+def _expert(view_goals: bool) -> PolicySpec:
+    """The privileged expert (1.25 m behind the target as a competing opponent, else 2.25 m)."""
+    return PolicySpec(lambda env, robot, overrides: Expert(env.sim, robot, ExpertConfig(
+        follow_distance=2.25 if robot != OPPONENT else 1.25, view_goals=view_goals)), sensors="none")
+
+
 POLICIES: dict[str, PolicySpec] = {
-    "expert": PolicySpec(lambda env, robot, overrides: Expert(env.sim, robot, ExpertConfig(
-        follow_distance=2.25 if robot != OPPONENT else 1.25)), sensors="none"),
+    "expert": _expert(view_goals=False),
+    "expert-view": _expert(view_goals=True),
     "gt-servo": PolicySpec(lambda env, robot, overrides: GTServo(), sensors="front"),
 }
 RESOLVERS: list[Callable[[str], "PolicySpec | None"]] = []

@@ -20,6 +20,10 @@ from comatrack.sim.scene import GRID_RESOLUTION
 from comatrack.sim.tracking import TRACKER, TrackingSim
 
 
+VIEW_TURNS: tuple[float, ...] = (0.5, -0.5, 1.0, -1.0)
+"""Turns (rad) of the trail goal about the target that ``ExpertConfig.view_goals`` tries, in order."""
+
+
 @dataclass(frozen=True)
 class ExpertConfig:
     """Gains and margins of the expert (distances in m, speeds in m/s, gains in 1/s)."""
@@ -31,6 +35,11 @@ class ExpertConfig:
     yaw_gain: float = 4.0
     lookahead: float = 0.6
     replan_every: int = 3
+    view_goals: bool = False
+    """Also keep people out of the goal's line of sight to the target, and when no goal on the trail has
+    such a view, stand beside the target instead (the trail goal turned 0.5 or 1.0 rad about it). On the
+    test splits it raised SR and TR on all six suites (see the README); off by default, because the
+    episodes' reference lengths were measured without it."""
 
     def __post_init__(self) -> None:
         if self.follow_distance <= 0.6:
@@ -81,12 +90,37 @@ class Expert:
             if np.linalg.norm(goal - target_xy) < max(0.9, 0.45 * behind):
                 los = self._line_of_sight_point()  # the trail folds back: stand off on the line of sight
                 goal = los if self.sim.scene.clearance_at(los) > self.config.clearance else goal
-            visible = segment_clear(self.sim.scene, goal, target_xy, 0.05)
+            visible = self._sees_target(goal)
             room = min((float(np.linalg.norm(goal - other)) for other in robots), default=np.inf)
             candidates.append((visible, min(room, 2 * ROBOT_RADIUS + 0.5), -behind, goal))
             if visible and room > 2 * ROBOT_RADIUS + 0.5:
                 return goal
+        if self.config.view_goals and not any(c[0] for c in candidates):
+            for angle in VIEW_TURNS:  # no view from the trail: beside the target
+                goal = target_xy + rotation(angle) @ (candidates[0][3] - target_xy)
+                room = min((float(np.linalg.norm(goal - other)) for other in robots), default=np.inf)
+                if (self.sim.scene.clearance_at(goal) > self.config.clearance and self._sees_target(goal)
+                        and room > 2 * ROBOT_RADIUS + 0.5):
+                    return goal
         return max(candidates, key=lambda c: c[:3])[3]
+
+    def _sees_target(self, point: np.ndarray) -> bool:
+        """Whether walls (and with ``view_goals`` other people) leave the line from ``point`` to the target
+        clear."""
+        target_xy = self.sim.target.position
+        if not segment_clear(self.sim.scene, point, target_xy, 0.05):
+            return False
+        if not self.config.view_goals:
+            return True
+        ab = target_xy - point
+        length_sq = float(ab @ ab)
+        for walker in self.sim.walkers:
+            if float(np.linalg.norm(walker.position - target_xy)) < 0.05:  # the target itself
+                continue
+            t = 0.0 if length_sq < 1e-12 else float(np.clip((walker.position - point) @ ab / length_sq, 0.0, 1.0))
+            if float(np.linalg.norm(point + t * ab - walker.position)) < walker.radius + 0.1:
+                return False
+        return True
 
     def _line_of_sight_point(self) -> np.ndarray:
         robot_xy = self.sim.robots[self.robot].pose[:2]
