@@ -226,9 +226,12 @@ def read_records(path: Path) -> list[dict[str, Any]]:
 
 def _done(path: Path, fingerprints: list[str], policy: str) -> dict[int, dict[str, Any]]:
     """Records of ``path`` that belong to this run: same episode content at the same index, same policy."""
-    return {r["episode_index"]: r for r in read_records(path)
-            if 0 <= r["episode_index"] < len(fingerprints) and r.get("episode_hash") == fingerprints[r["episode_index"]]
-            and r.get("policy") == policy}
+    def ours(record: dict[str, Any]) -> bool:
+        index = record["episode_index"]
+        return (0 <= index < len(fingerprints) and record.get("episode_hash") == fingerprints[index]
+                and record.get("policy") == policy)
+
+    return {r["episode_index"]: r for r in read_records(path) if ours(r)}
 
 
 def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
@@ -376,10 +379,10 @@ def interval_cell(summary: dict[str, Any], key: str) -> str:
 
 def summary_table(summaries: list[dict[str, Any]]) -> str:
     """A Markdown table of summaries (one row each) with 95 % intervals."""
-    cell = interval_cell
     lines = ["| suite | split | policy | episodes | SR | TR | CR | scene contact | robot contact |",
              "|---|---|---|---:|---|---|---|---:|---:|"]
     for s in summaries:
-        lines.append(f"| {s['suite']} | {s['split']} | {s.get('label', s['policy'])} | {s['episodes']} | {cell(s, 'SR')} | "
-                     f"{cell(s, 'TR')} | {cell(s, 'CR')} | {s['scene_contact_rate']:.1f} | {s['robot_contact_rate']:.1f} |")
+        metrics = " | ".join(interval_cell(s, key) for key in ("SR", "TR", "CR"))
+        lines.append(f"| {s['suite']} | {s['split']} | {s.get('label', s['policy'])} | {s['episodes']} | {metrics} | "
+                     f"{s['scene_contact_rate']:.1f} | {s['robot_contact_rate']:.1f} |")
     return "\n".join(lines) + "\n"
