@@ -20,6 +20,8 @@ from comatrack.sim.scene import GRID_RESOLUTION
 from comatrack.sim.tracking import TRACKER, TrackingSim
 
 
+ROOM: float = 2 * ROBOT_RADIUS + 0.5
+"""Distance (m) a goal keeps from the other robot."""
 VIEW_TURNS: tuple[float, ...] = (0.5, -0.5, 1.0, -1.0)
 """Turns (rad) of the trail goal about the target that ``ExpertConfig.view_goals`` tries, in order."""
 
@@ -90,17 +92,15 @@ class Expert:
             if np.linalg.norm(goal - target_xy) < max(0.9, 0.45 * behind):
                 los = self._line_of_sight_point()  # the trail folds back: stand off on the line of sight
                 goal = los if self.sim.scene.clearance_at(los) > self.config.clearance else goal
-            visible = self._sees_target(goal)
-            room = min((float(np.linalg.norm(goal - other)) for other in robots), default=np.inf)
-            candidates.append((visible, min(room, 2 * ROBOT_RADIUS + 0.5), -behind, goal))
-            if visible and room > 2 * ROBOT_RADIUS + 0.5:
+            visible, room = self._sees_target(goal), self._room(goal, robots)
+            candidates.append((visible, min(room, ROOM), -behind, goal))
+            if visible and room > ROOM:
                 return goal
         if self.config.view_goals and not any(c[0] for c in candidates):
             for angle in VIEW_TURNS:  # no view from the trail: beside the target
                 goal = target_xy + rotation(angle) @ (candidates[0][3] - target_xy)
-                room = min((float(np.linalg.norm(goal - other)) for other in robots), default=np.inf)
                 if (self.sim.scene.clearance_at(goal) > self.config.clearance and self._sees_target(goal)
-                        and room > 2 * ROBOT_RADIUS + 0.5):
+                        and self._room(goal, robots) > ROOM):
                     return goal
         return max(candidates, key=lambda c: c[:3])[3]
 
@@ -112,15 +112,13 @@ class Expert:
             return False
         if not self.config.view_goals:
             return True
-        ab = target_xy - point
-        length_sq = float(ab @ ab)
-        for walker in self.sim.walkers:
-            if float(np.linalg.norm(walker.position - target_xy)) < 0.05:  # the target itself
-                continue
-            t = 0.0 if length_sq < 1e-12 else float(np.clip((walker.position - point) @ ab / length_sq, 0.0, 1.0))
-            if float(np.linalg.norm(point + t * ab - walker.position)) < walker.radius + 0.1:
-                return False
-        return True
+        return all(_segment_gap(point, target_xy, walker.position) >= walker.radius + 0.1
+                   for walker in self.sim.walkers if walker is not self.sim.target)
+
+    @staticmethod
+    def _room(goal: np.ndarray, robots: list[np.ndarray]) -> float:
+        """Distance (m) from ``goal`` to the nearest other robot (inf without one)."""
+        return min((float(np.linalg.norm(goal - other)) for other in robots), default=np.inf)
 
     def _line_of_sight_point(self) -> np.ndarray:
         robot_xy = self.sim.robots[self.robot].pose[:2]
@@ -287,11 +285,8 @@ class Expert:
     def _segment_free(self, a: np.ndarray, b: np.ndarray, obstacles: list[tuple[np.ndarray, float]]) -> bool:
         if not segment_clear(self.sim.scene, a, b, self.config.clearance):
             return False
-        ab = b - a
-        length_sq = float(ab @ ab)
         for position, r in obstacles:
-            t = 0.0 if length_sq < 1e-12 else float(np.clip((position - a) @ ab / length_sq, 0.0, 1.0))
-            if np.linalg.norm(a + t * ab - position) < r + self.config.clearance and np.linalg.norm(position - b) > 0.3:
+            if _segment_gap(a, b, position) < r + self.config.clearance and np.linalg.norm(position - b) > 0.3:
                 return False
         return True
 
@@ -302,3 +297,11 @@ class Expert:
             return None
         nearest = candidates[int(np.argmin(((candidates - np.array(cell)) ** 2).sum(axis=1)))]
         return int(nearest[0]), int(nearest[1])
+
+
+def _segment_gap(a: np.ndarray, b: np.ndarray, point: np.ndarray) -> float:
+    """Distance (m) from ``point`` (2,) to the segment ``a -> b``."""
+    ab = b - a
+    length_sq = float(ab @ ab)
+    t = 0.0 if length_sq < 1e-12 else float(np.clip((point - a) @ ab / length_sq, 0.0, 1.0))
+    return float(np.linalg.norm(a + t * ab - point))
