@@ -51,3 +51,12 @@ def compose_pose(reference: np.ndarray, relative: np.ndarray) -> np.ndarray:
     """Inverse of :func:`relative_pose`: a pose given in ``reference``'s frame, in the world frame."""
     xy = body_to_world(np.asarray(relative[:2]), reference)
     return np.array([xy[0], xy[1], wrap_angle(float(reference[2]) + float(relative[2]))])
+
+
+def point_segment_distance(points: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """(K, P) distance (m) from each point (P, 2) to each segment ``starts[k] -> ends[k]`` (K, 2)."""
+    seg = (ends - starts)[:, None, :]  # (K, 1, 2)
+    rel = points[None, :, :] - starts[:, None, :]  # (K, P, 2)
+    along = np.clip((rel * seg).sum(axis=-1) / np.maximum((seg * seg).sum(axis=-1), 1e-12), 0.0, 1.0)
+    gap = rel - along[..., None] * seg
+    return np.hypot(gap[..., 0], gap[..., 1])

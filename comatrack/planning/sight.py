@@ -3,12 +3,16 @@
 The scan's returns, taken in ray order, are joined into wall segments wherever two neighbouring returns
 lie at most ``max_gap`` apart, so a wall blocks a sight line even between two rays. Used by the
 ``pursuit`` proposer to find a place from which a target hidden behind a corner is in view again;
-:func:`point_segment_distance` also serves the ``mpc`` filter.
+:func:`~comatrack.geometry.point_segment_distance` (re-exported here) also serves the ``mpc`` filter.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from comatrack.geometry import point_segment_distance
+
+__all__ = ["point_segment_distance", "segments_blocked", "wall_end_points", "wall_segments"]
 
 
 def wall_segments(ranges: np.ndarray, angles: np.ndarray, max_range: float, max_gap: float = 0.6,
@@ -68,12 +72,3 @@ def wall_end_points(walls: np.ndarray) -> np.ndarray:
     starts, ends = walls[:, 0], walls[:, 1]
     shared = (ends == np.roll(starts, -1, axis=0)).all(axis=1)
     return np.concatenate([starts, ends[~shared]])
-
-
-def point_segment_distance(points: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """(K, P) distance (m) from each point (P, 2) to each segment ``starts[k] -> ends[k]`` (K, 2)."""
-    seg = (ends - starts)[:, None, :]  # (K, 1, 2)
-    rel = points[None, :, :] - starts[:, None, :]  # (K, P, 2)
-    along = np.clip((rel * seg).sum(axis=-1) / np.maximum((seg * seg).sum(axis=-1), 1e-12), 0.0, 1.0)
-    gap = rel - along[..., None] * seg
-    return np.hypot(gap[..., 0], gap[..., 1])

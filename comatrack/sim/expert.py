@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from comatrack.contract import MAX_SPEED, ROBOT_RADIUS, N_WAYPOINTS, WAYPOINT_DT
-from comatrack.geometry import relative_pose, rotation, wrap_angle
+from comatrack.geometry import point_segment_distance, relative_pose, rotation, wrap_angle
 from comatrack.sim.paths import astar, segment_clear, smooth
 from comatrack.sim.scene import GRID_RESOLUTION
 from comatrack.sim.tracking import TRACKER, TrackingSim
@@ -112,8 +112,11 @@ class Expert:
             return False
         if not self.config.view_goals:
             return True
-        return all(_segment_gap(point, target_xy, walker.position) >= walker.radius + 0.1
-                   for walker in self.sim.walkers if walker is not self.sim.target)
+        others = [walker for walker in self.sim.walkers if walker is not self.sim.target]
+        if not others:
+            return True
+        gaps = point_segment_distance(np.array([w.position for w in others]), point[None], target_xy[None])[0]
+        return bool(np.all(gaps >= np.array([w.radius for w in others]) + 0.1))
 
     @staticmethod
     def _room(goal: np.ndarray, robots: list[np.ndarray]) -> float:
@@ -286,7 +289,8 @@ class Expert:
         if not segment_clear(self.sim.scene, a, b, self.config.clearance):
             return False
         for position, r in obstacles:
-            if _segment_gap(a, b, position) < r + self.config.clearance and np.linalg.norm(position - b) > 0.3:
+            gap = float(point_segment_distance(position[None], a[None], b[None])[0, 0])
+            if gap < r + self.config.clearance and np.linalg.norm(position - b) > 0.3:
                 return False
         return True
 
@@ -297,11 +301,3 @@ class Expert:
             return None
         nearest = candidates[int(np.argmin(((candidates - np.array(cell)) ** 2).sum(axis=1)))]
         return int(nearest[0]), int(nearest[1])
-
-
-def _segment_gap(a: np.ndarray, b: np.ndarray, point: np.ndarray) -> float:
-    """Distance (m) from ``point`` (2,) to the segment ``a -> b``."""
-    ab = b - a
-    length_sq = float(ab @ ab)
-    t = 0.0 if length_sq < 1e-12 else float(np.clip((point - a) @ ab / length_sq, 0.0, 1.0))
-    return float(np.linalg.norm(a + t * ab - point))
