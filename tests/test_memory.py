@@ -266,6 +266,56 @@ def test_a_poorly_grounded_newcomer_does_not_take_a_described_lock() -> None:
     assert all(o.target is not None and not o.target.visible for o in outputs[12:])
 
 
+def distractor_steps_in_front(seed: int, looks_alike: bool) -> Episode:
+    """Described instruction: a distractor (grounding 0.4) nobody has seen yet steps in 0.6 m in front of
+    the target (grounding 0.9), 4 degrees off its line of sight, and hides it for 14 steps. Its floor
+    point lies within the rescue's bearing and range error of the target's track. ``looks_alike``: the
+    distractor wears the target's clothes (else its own)."""
+    rng = np.random.default_rng(seed)
+    steps = 50
+    look = appearance(rng)
+    target = Walker(0, line((2.6, 0.0), (0.0, -0.1), steps), look, grounding=0.9)
+    target.visible = (np.arange(steps) < 21) | (np.arange(steps) >= 35)
+    other = Walker(1, line((2.0, 0.15), (0.0, -0.1), steps), look if looks_alike else appearance(rng), grounding=0.4)
+    other.visible = np.arange(steps) >= 21
+    return render([target, other], static_robot(steps), rng, target_id=0, noise=Noise(position_std=0.05))
+
+
+def lock_took(episode: Episode, outputs: list[MemoryOutput], gt_id: int) -> bool:
+    """Whether the target belief was ever matched to a detection of ``gt_id``."""
+    return any(o.target is not None and o.target.visible and any(
+        d.extra["gt_id"] == gt_id and np.array_equal(d.box, o.target.box) for d in dets)
+        for o, dets in zip(outputs, episode.detections))
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_target_track_does_not_rescue_a_detection_that_looks_different(seed: int) -> None:
+    """The rescue (a track seen a step ago takes a free detection near it, outside its gate) keeps to
+    ``rescue_appearance_gate`` when appearance is used: the distractor is not a thrown floor point of the
+    target."""
+    episode = distractor_steps_in_front(seed, looks_alike=False)
+    outputs = run_memory(KalmanMemory(), episode, selection="grounding")
+    assert not lock_took(episode, outputs, 1), "the target's track rescued the distractor that looks different"
+    assert evaluate(episode, outputs).correct_fraction == 1.0
+
+
+def test_a_distractor_that_looks_different_is_rescued_without_the_appearance_gate() -> None:
+    """The failure the gate guards against: with ``rescue_appearance_gate=inf`` the target's track takes
+    the distractor's detection on most seeds."""
+    off = KalmanMemory(rescue_appearance_gate=math.inf)
+    taken = sum(lock_took(ep, run_memory(off, ep, selection="grounding"), 1)
+                for ep in (distractor_steps_in_front(seed, looks_alike=False) for seed in SEEDS))
+    assert taken >= 3
+
+
+def test_a_lookalike_stepping_in_front_is_rescued() -> None:
+    """The contrast: in the target's clothes (appearance within the gate) the rescue takes the distractor
+    on most seeds, as it takes a clone's under a generic instruction; only motion could tell them apart."""
+    taken = sum(lock_took(ep, run_memory(KalmanMemory(), ep, selection="grounding"), 1)
+                for ep in (distractor_steps_in_front(seed, looks_alike=True) for seed in SEEDS))
+    assert taken >= 3
+
+
 # -- opponent ---------------------------------------------------------------------------------------------
 def test_opponent_tracked_apart_from_people() -> None:
     rng = np.random.default_rng(11)

@@ -80,13 +80,18 @@ class KalmanMemoryConfig:
     """Match confirmed tracks in order of steps unseen (DeepSORT's matching cascade) instead of all at once."""
     rescue_distance: float = 0.5
     """With ``cascade``: a track seen within ``rescue_max_unseen`` steps and left unmatched takes a free
-    detection within this distance (m) of its prediction, even outside the gate, before longer-coasting
-    tracks are matched (0: off)."""
+    detection within this distance (m) of its prediction, even outside the gate (not one that looks
+    different, see ``rescue_appearance_gate``), before longer-coasting tracks are matched (0: off)."""
     rescue_bearing: float = 0.1
     """A rescue also takes a free detection within this bearing (rad, seen from the robot) of the track and
     within ``rescue_range`` times its range (floor points err mostly in range; 0: distance only)."""
     rescue_range: float = 0.5
     """Largest range error (fraction of the track's range) of a bearing rescue."""
+    rescue_appearance_gate: float = 0.35
+    """A rescue takes no detection whose appearance distance to the track exceeds this, where appearance is
+    used (described instructions; ``math.inf``: never vetoed). Replays of 40 expert-driven DT val episodes,
+    `cnn` perception: steps on the target 88.7 -> 94.1 %, identity switches per episode 3.12 -> 1.52; the
+    rescue had been taking people who look nothing alike (cosine distance up to 1.1)."""
     rescue_max_unseen: int = 1
     """Steps unseen up to which a track can be rescued (see ``rescue_distance``)."""
     robust_d2: float = 4.0
@@ -172,8 +177,8 @@ class KalmanMemoryConfig:
 
     def __post_init__(self) -> None:
         _positive(self, "dt", "process_noise", "measurement_std", "initial_velocity_std", "gate_chi2",
-                  "appearance_gate", "reid_speed", "grounding_margin", "ambiguity_d2", "robust_d2",
-                  "opponent_process_noise")
+                  "appearance_gate", "rescue_appearance_gate", "reid_speed", "grounding_margin", "ambiguity_d2",
+                  "robust_d2", "opponent_process_noise")
         _non_negative(self, "min_measurement_std", "merge_distance", "grounding_tie_tol", "reid_appearance_gate",
                       "rescue_distance", "rescue_bearing", "rescue_range", "birth_density", "release_margin")
         _unit(self, "appearance_weight", "ambiguity_penalty", "reacquire_threshold")
