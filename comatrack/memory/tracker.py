@@ -103,7 +103,7 @@ class MultiObjectTracker:
         # the gains of pairing (see ``assign``), once for the whole matrix: every cascade level takes a slice
         self._gain = None if limit is None else pair_gains(cost, limit)
         self._gain_evidence = None if limit is None else pair_gains(evidence, limit + hold)
-        matches = self._cascade(confirmed, evidence, free, meas, d2, app)
+        matches = self._cascade(confirmed, evidence, free, meas, d2, app if use_appearance else None)
         if appearance_reid and coasting:
             matches += self._match_by_appearance(coasting, matches, meas, app, free)
         matches += self._match(tentative, cost, free, self._gain)
@@ -201,7 +201,7 @@ class MultiObjectTracker:
         return {i: c for i, c in held.items() if self.tracks[i].ambiguous_steps < cfg.ambiguity_hold}
 
     def _cascade(self, confirmed: list[int], evidence: np.ndarray, free: np.ndarray,
-                 meas: Measurements, d2: np.ndarray, app: np.ndarray) -> list[tuple[int, int]]:
+                 meas: Measurements, d2: np.ndarray, app: np.ndarray | None) -> list[tuple[int, int]]:
         """Match confirmed tracks in order of steps unseen (DeepSORT's matching cascade), so a long-coasting
         track's broad prediction cannot take a detection from a track seen a moment ago. Before any track
         unseen for longer than ``rescue_max_unseen`` steps is matched, such recently seen tracks left
@@ -210,9 +210,9 @@ class MultiObjectTracker:
         that has been coasting for seconds), unless another unmatched confirmed track, unseen for at most
         ``ambiguity_max_unseen`` steps, has that detection inside its gate and nearer its own prediction (then
         it is that track's: the person it follows, seen again after a step or two hidden, not the rescued
-        track's, which that person now hides), or its appearance distance ``app`` (T, N) to the track exceeds
-        ``rescue_appearance_gate`` (someone who looks different is not a thrown floor point of the person
-        just seen)."""
+        track's, which that person now hides), or its appearance distance ``app`` (T, N; ``None`` when
+        appearance is not used) to the track exceeds ``rescue_appearance_gate`` (someone who looks
+        different is not a thrown floor point of the person just seen)."""
         cfg = self.cfg
         if not cfg.cascade:
             return self._match(confirmed, evidence, free, self._gain_evidence)
@@ -230,7 +230,8 @@ class MultiObjectTracker:
         return matches
 
     def _rescue(self, confirmed: list[int], unseen: dict[int, int], matches: list[tuple[int, int]],
-                meas: Measurements, free: np.ndarray, d2: np.ndarray, app: np.ndarray) -> list[tuple[int, int]]:
+                meas: Measurements, free: np.ndarray, d2: np.ndarray, app: np.ndarray | None
+                ) -> list[tuple[int, int]]:
         taken = {i for i, _ in matches}
         rows = [i for i in confirmed if i not in taken and unseen[i] <= self.cfg.rescue_max_unseen]
         cols = free.nonzero()[0]
@@ -256,7 +257,8 @@ class MultiObjectTracker:
             claims = (d2[np.ix_(others, cols)] <= cfg.gate_chi2)[:, None, :] & (other_dist[:, None, :] < dist[None])
             claims &= (np.array(others)[:, None] != np.array(rows)[None, :])[:, :, None]  # (O, R, C)
             ok &= ~claims.any(axis=0)
-        ok &= ~(app[np.ix_(rows, cols)] > cfg.rescue_appearance_gate)  # NaN (appearance unused) never vetoes
+        if app is not None:
+            ok &= ~(app[np.ix_(rows, cols)] > cfg.rescue_appearance_gate)  # NaN (unknown appearance) never vetoes
         cost = np.where(ok, dist, INFEASIBLE)
         out = [(rows[r], int(cols[c])) for r, c in assign(cost)]
         for _, j in out:
