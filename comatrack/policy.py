@@ -96,7 +96,8 @@ class PolicyConfig:
         return cls.from_dict(data)
 
     def with_overrides(self, overrides: Sequence[str]) -> "PolicyConfig":
-        """Apply ``slot=name`` (swap a stage) or ``slot.param=value`` (set a parameter, value as JSON)."""
+        """Apply ``slot=name`` (swap a stage; naming the stage already there keeps its parameters) or
+        ``slot.param=value`` (set a parameter, value as JSON)."""
         config = self
         for item in overrides:
             key, sep, raw = item.partition("=")
@@ -107,7 +108,9 @@ class PolicyConfig:
                 raise ValueError(f"unknown stage slot {slot!r}; valid: {', '.join(name for name, _ in SLOTS)}")
             current = getattr(config, slot)
             if not param:
-                config = replace(config, **{slot: StageSpec(raw.strip())})
+                name = raw.strip()
+                kept = current.params if current is not None and current.name == name else {}
+                config = replace(config, **{slot: StageSpec(name, kept)})
             else:
                 if current is None:
                     raise ValueError(f"slot {slot!r} is empty; set its stage first ({slot}=NAME)")
@@ -119,12 +122,16 @@ class PolicyConfig:
         return config
 
 
+HSV_MEMORY = StageSpec("kalman", {"rescue_appearance_gate": 0.0})
+"""The memory of the ``hsv`` presets: colour histograms of a partly hidden body drift past the rescue's
+appearance gate, so appearance does not veto a rescue there (see ``KalmanMemoryConfig``)."""
+
 PRESETS: dict[str, PolicyConfig] = {
     "classical": PolicyConfig(detector=StageSpec("classical"), embedder=StageSpec("hsv"),
-                              grounder=StageSpec("keyword"), memory=StageSpec("kalman"),
+                              grounder=StageSpec("keyword"), memory=HSV_MEMORY,
                               proposer=StageSpec("pursuit"), safety=StageSpec("mpc")),
     "oracle": PolicyConfig(detector=StageSpec("oracle"), embedder=StageSpec("hsv"), grounder=StageSpec("keyword"),
-                           memory=StageSpec("kalman"), proposer=StageSpec("pursuit"), safety=StageSpec("mpc")),
+                           memory=HSV_MEMORY, proposer=StageSpec("pursuit"), safety=StageSpec("mpc")),
     "learned": PolicyConfig(detector=StageSpec("cnn"), embedder=StageSpec("cnn"), grounder=StageSpec("text"),
                             memory=StageSpec("kalman"), proposer=StageSpec("flow"), safety=StageSpec("mpc")),
 }

@@ -300,9 +300,9 @@ def test_target_track_does_not_rescue_a_detection_that_looks_different(seed: int
 
 
 def test_a_distractor_that_looks_different_is_rescued_without_the_appearance_gate() -> None:
-    """The failure the gate guards against: with ``rescue_appearance_gate=inf`` the target's track takes
-    the distractor's detection on most seeds."""
-    off = KalmanMemory(rescue_appearance_gate=math.inf)
+    """The failure the gate guards against: with ``rescue_appearance_gate=0`` (off) the target's track
+    takes the distractor's detection on most seeds."""
+    off = KalmanMemory(rescue_appearance_gate=0.0)
     taken = sum(lock_took(ep, run_memory(off, ep, selection="grounding"), 1)
                 for ep in (distractor_steps_in_front(seed, looks_alike=False) for seed in SEEDS))
     assert taken >= 3

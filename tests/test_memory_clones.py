@@ -309,7 +309,7 @@ def test_episodes_round_trip_through_npz_and_relabel(tmp_path) -> None:
 @pytest.mark.parametrize("field,value", [("birth_density", -0.1), ("rescue_distance", -0.5), ("robust_d2", 0.0),
                                          ("cascade", 1), ("rescue_max_unseen", 0), ("resume_gap", -1),
                                          ("release_unseen", 1.5), ("release_margin", -0.1),
-                                         ("grounded_release_unseen", -1), ("rescue_appearance_gate", 0.0)])
+                                         ("grounded_release_unseen", -1), ("rescue_appearance_gate", -0.1)])
 def test_invalid_new_parameters_raise(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):
         KalmanMemoryConfig(**{field: value})

@@ -67,6 +67,15 @@ def test_swapping_a_stage_by_config_changes_the_stage():
         preset("classical").with_overrides(["planner=pursuit"])
 
 
+def test_naming_the_stage_already_in_a_slot_keeps_its_parameters():
+    """``memory=kalman`` on a preset whose memory is a tuned ``kalman`` is a no-op (an ablation's
+    baseline cell must be the preset itself); naming another stage drops the old parameters."""
+    tuned = preset("classical").memory
+    assert tuned.params  # the hsv presets tune their memory
+    assert preset("classical").with_overrides(["memory=kalman"]).memory == tuned
+    assert preset("classical").with_overrides(["memory=none"]).memory.params == {}
+
+
 def test_config_file_round_trip(tmp_path):
     path = tmp_path / "policy.json"
     import json

@@ -89,9 +89,12 @@ class KalmanMemoryConfig:
     """Largest range error (fraction of the track's range) of a bearing rescue."""
     rescue_appearance_gate: float = 0.35
     """A rescue takes no detection whose appearance distance to the track exceeds this, where appearance is
-    used (described instructions; ``math.inf``: never vetoed). Replays of 40 expert-driven DT val episodes,
-    `cnn` perception: steps on the target 88.7 -> 94.1 %, identity switches per episode 3.12 -> 1.52; the
-    rescue had been taking people who look nothing alike (cosine distance up to 1.1)."""
+    used (described instructions; 0: appearance never vetoes a rescue). Replays of 40 expert-driven DT val
+    episodes, `cnn` perception: steps on the target 88.7 -> 94.1 %, identity switches per episode 3.12 ->
+    1.52; the rescue had been taking people who look nothing alike (cosine distance up to 1.1). It needs
+    an embedder whose distances hold up when a body is partly hidden: with `hsv` it also refuses the
+    target's own thrown floor points (DT val, `oracle` detector: 96.8 -> 95.3 %), so the `classical` and
+    `oracle` presets turn it off."""
     rescue_max_unseen: int = 1
     """Steps unseen up to which a track can be rescued (see ``rescue_distance``)."""
     robust_d2: float = 4.0
@@ -177,10 +180,11 @@ class KalmanMemoryConfig:
 
     def __post_init__(self) -> None:
         _positive(self, "dt", "process_noise", "measurement_std", "initial_velocity_std", "gate_chi2",
-                  "appearance_gate", "rescue_appearance_gate", "reid_speed", "grounding_margin", "ambiguity_d2",
-                  "robust_d2", "opponent_process_noise")
+                  "appearance_gate", "reid_speed", "grounding_margin", "ambiguity_d2", "robust_d2",
+                  "opponent_process_noise")
         _non_negative(self, "min_measurement_std", "merge_distance", "grounding_tie_tol", "reid_appearance_gate",
-                      "rescue_distance", "rescue_bearing", "rescue_range", "birth_density", "release_margin")
+                      "rescue_distance", "rescue_bearing", "rescue_range", "birth_density", "release_margin",
+                      "rescue_appearance_gate")
         _unit(self, "appearance_weight", "ambiguity_penalty", "reacquire_threshold")
         _unit(self, "coast_velocity_decay", "opponent_velocity_decay", "grounding_rate", "confidence_rate",
               "coast_confidence_decay", open_low=True)

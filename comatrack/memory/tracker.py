@@ -103,7 +103,8 @@ class MultiObjectTracker:
         # the gains of pairing (see ``assign``), once for the whole matrix: every cascade level takes a slice
         self._gain = None if limit is None else pair_gains(cost, limit)
         self._gain_evidence = None if limit is None else pair_gains(evidence, limit + hold)
-        matches = self._cascade(confirmed, evidence, free, meas, d2, app if use_appearance else None)
+        matches = self._cascade(confirmed, evidence, free, meas, d2,
+                               app if use_appearance and cfg.rescue_appearance_gate > 0 else None)
         if appearance_reid and coasting:
             matches += self._match_by_appearance(coasting, matches, meas, app, free)
         matches += self._match(tentative, cost, free, self._gain)
@@ -211,8 +212,8 @@ class MultiObjectTracker:
         ``ambiguity_max_unseen`` steps, has that detection inside its gate and nearer its own prediction (then
         it is that track's: the person it follows, seen again after a step or two hidden, not the rescued
         track's, which that person now hides), or its appearance distance ``app`` (T, N; ``None`` when
-        appearance is not used) to the track exceeds ``rescue_appearance_gate`` (someone who looks
-        different is not a thrown floor point of the person just seen)."""
+        appearance is not used or the gate is off) to the track exceeds ``rescue_appearance_gate`` (someone
+        who looks different is not a thrown floor point of the person just seen)."""
         cfg = self.cfg
         if not cfg.cascade:
             return self._match(confirmed, evidence, free, self._gain_evidence)
