@@ -109,7 +109,7 @@ class PolicyConfig:
             current = getattr(config, slot)
             if not param:
                 name = raw.strip()
-                kept = current.params if current is not None and current.name == name else {}
+                kept = dict(current.params) if current is not None and current.name == name else {}
                 config = replace(config, **{slot: StageSpec(name, kept)})
             else:
                 if current is None:
