@@ -94,7 +94,7 @@ class KalmanMemoryConfig:
     1.52; the rescue had been taking people who look nothing alike (cosine distance up to 1.1). It needs
     an embedder whose distances hold up when a body is partly hidden: with `hsv` it also refuses the
     target's own thrown floor points (DT val, `oracle` detector: 96.8 -> 95.3 %), so the `classical` and
-    `oracle` presets turn it off."""
+    `oracle` presets turn it off. Robot tracks never apply it (see :meth:`for_robots`)."""
     rescue_max_unseen: int = 1
     """Steps unseen up to which a track can be rescued (see ``rescue_distance``)."""
     robust_d2: float = 4.0
@@ -202,10 +202,11 @@ class KalmanMemoryConfig:
     def for_robots(self) -> "KalmanMemoryConfig":
         """The config robot tracks run with: ``opponent_max_age`` for every robot track (the opponent's
         too: it is not held like the locked target), ``opponent_velocity_decay`` while coasting,
-        ``opponent_n_init`` hits to confirm and ``opponent_process_noise``."""
+        ``opponent_n_init`` hits to confirm and ``opponent_process_noise``; appearance never vetoes a
+        robot's rescue (the robots look alike, and one looks different from every side)."""
         return replace(self, max_age=self.opponent_max_age, target_max_age=self.opponent_max_age,
                        coast_velocity_decay=self.opponent_velocity_decay, n_init=self.opponent_n_init,
-                       process_noise=self.opponent_process_noise)
+                       process_noise=self.opponent_process_noise, rescue_appearance_gate=0.0)
 
 
 @dataclass(frozen=True)
