@@ -2,7 +2,7 @@
 ground truth: a thrown floor point taken by a long-coasting track, a coasting target taken by a clone that
 appears at the edge of its broad gate, re-acquisition onto someone tracked all along, a lock held on a stale
 track after the target came back as a new one, an assignment forced to pair every track, one outlier dragging
-a track, and a held pair of clones freezing the target. Where the
+a track, a held pair of clones freezing the target, and a slow clone standing in for a fast target. Where the
 fix has a switch, the test also runs the memory with it turned off, so it shows the failure it guards
 against."""
 
@@ -13,10 +13,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from comatrack.contract import Detection
 from comatrack.memory import KalmanMemory, KalmanMemoryConfig
 from comatrack.memory.association import INFEASIBLE, assign
 from comatrack.memory.evaluation import (Episode, evaluate, load_episodes, relabel, run_memory, save_episodes)
 from comatrack.memory.synthetic import Noise, Walker, appearance, line, render, static_robot
+from comatrack.memory.track import MotionModel, Track
 
 SEEDS = (0, 1, 2, 3, 4)
 QUIET = Noise(position_std=0.05)
@@ -207,9 +209,6 @@ def test_a_newcomer_beyond_walking_reach_does_not_take_the_lock(seed: int) -> No
 
 def test_a_track_matched_after_a_long_coast_counts_as_resumed() -> None:
     """``resumed_step`` moves to a match after more than ``resume_gap`` unseen steps, not after a short gap."""
-    from comatrack.contract import Detection
-    from comatrack.memory.track import MotionModel, Track
-
     cfg = KalmanMemoryConfig(resume_gap=3)
     det = Detection(view="front", box=np.array([0.0, 0.0, 1.0, 1.0]), score=0.9, label="person",
                     floor_xy=np.array([2.0, 0.0]))
@@ -280,6 +279,60 @@ def test_one_surprising_floor_point_is_down_weighted() -> None:
     assert robust < 0.7 * plain
 
 
+# -- a slow clone where a fast target was predicted ------------------------------------------------------
+def slow_clone_in_the_gap(seed: int, clone_speed: float = 0.6) -> Episode:
+    """The target walks right (-y) at 1.3 m/s and is hidden from step 20 to 34; at step 27 a clone nobody
+    has seen steps out where the coasting prediction expects the target, walking the same way at
+    ``clone_speed``; the target comes back at step 35, 0.8 m beyond the clone."""
+    rng = np.random.default_rng(seed)
+    steps = 70
+    look = appearance(rng)
+    target = Walker(0, line((4.0, 2.0), (0.0, -1.3), steps), look)
+    target.visible = (np.arange(steps) < 20) | (np.arange(steps) >= 35)
+    start_y = -1.3 + clone_speed * 2.7  # at the target's predicted spot at step 27
+    clone = Walker(1, line((4.0, start_y), (0.0, -clone_speed), steps), look)
+    clone.visible = np.arange(steps) >= 27
+    return render([target, clone], static_robot(steps), rng, target_id=0, noise=QUIET)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_a_clone_walking_at_another_speed_loses_the_lock_to_the_target_back_on_a_new_track(seed: int) -> None:
+    """Motion alone cannot refuse the clone (it stands where the target was predicted), but it walks at
+    0.6 m/s where the target walked at 1.3: once the locked track has been followed for ``gait_window``
+    steps, the gait check moves the lock to the newcomer that walks like the target. Off, the lock stays on
+    the clone to the end."""
+    episode = slow_clone_in_the_gap(seed)
+    on = evaluate(episode, run_memory(KalmanMemory(), episode, selection="first_in_view")).selected
+    assert set(on[:27]) == {0} and 1 in on[27:35]  # the clone does take the lock first
+    assert set(on[45:]) == {0}
+    off = evaluate(episode, run_memory(KalmanMemory(gait_window=0), episode, selection="first_in_view")).selected
+    assert set(off[45:]) == {1}
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_a_clone_walking_at_the_target_speed_is_not_told_apart(seed: int) -> None:
+    """The check's limit: a clone at the target's own speed looks like the target in every respect the
+    memory sees, so the lock stays with whoever the motion gave it (as without the check)."""
+    episode = slow_clone_in_the_gap(seed, clone_speed=1.2)
+    on = evaluate(episode, run_memory(KalmanMemory(), episode, selection="first_in_view")).selected
+    off = evaluate(episode, run_memory(KalmanMemory(gait_window=0), episode, selection="first_in_view")).selected
+    assert on == off
+
+
+def test_track_speed_is_the_displacement_over_the_time_between_matches() -> None:
+    cfg = KalmanMemoryConfig()
+    path = line((0.0, 0.0), (0.6, 0.8), 12)  # 1 m/s
+    dets = [Detection(view="front", box=np.zeros(4), score=1.0, floor_xy=xy) for xy in path]
+    track = Track(0, "person", path[0], np.eye(2) * 0.01, MotionModel.from_config(cfg), cfg, dets[0], 0.0, 0)
+    for step in range(1, 12):
+        track.predict()
+        if step != 6:  # one missed step: the time between still counts it
+            track.update(path[step], np.eye(2) * 0.01, dets[step], 0.0, step, 0.0, None)
+    assert track.speed(0, 11) == pytest.approx(1.0)
+    assert track.speed(5, 5) == pytest.approx(1.0) and track.first_match(6)[0] == 7
+    assert track.speed(5, 7) is None  # spans 6 steps
+
+
 # -- recordings --------------------------------------------------------------------------------------------
 def test_episodes_round_trip_through_npz_and_relabel(tmp_path) -> None:
     episode = edge_clone_episode(0)
@@ -309,7 +362,10 @@ def test_episodes_round_trip_through_npz_and_relabel(tmp_path) -> None:
 @pytest.mark.parametrize("field,value", [("birth_density", -0.1), ("rescue_distance", -0.5), ("robust_d2", 0.0),
                                          ("cascade", 1), ("rescue_max_unseen", 0), ("resume_gap", -1),
                                          ("release_unseen", 1.5), ("release_margin", -0.1),
-                                         ("grounded_release_unseen", -1), ("rescue_appearance_gate", -0.1)])
+                                         ("grounded_release_unseen", -1), ("rescue_appearance_gate", -0.1),
+                                         ("gait_window", -1), ("gait_trail", 10), ("gait_margin", 0.0),
+                                         ("gait_probation", 1.5), ("gait_candidate_span", 0),
+                                         ("gait_decay", 0.0), ("gait_moving", -0.1)])
 def test_invalid_new_parameters_raise(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):
         KalmanMemoryConfig(**{field: value})

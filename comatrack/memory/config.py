@@ -177,22 +177,50 @@ class KalmanMemoryConfig:
     confidence-based switch and the deletion re-acquire). The target back on a new track scores like the
     stale lock, so the confidence-based switch, which needs a margin over the lock, never took it (DT val,
     ``learned``: the lock coasted 50 steps while the target, detected behind the robot, scored 0.95)."""
+    gait_window: int = 10
+    """Generic instruction: steps over which the locked track's walking speed is measured for the gait
+    check (0: off). The clones of AT look alike but walk at their own speeds; when the locked track is
+    matched again after a gap or held at a crossing, a track that then walks at another speed than the
+    target's is a clone, and the lock moves to the newcomer that walks like the target (see
+    :meth:`TargetSelector._gait`). Replays of 40 expert-driven AT episodes, steps on the target: val
+    `oracle` 88.6 -> 90.4 %, train `oracle` 80.9 -> 84.0 % and 79.3 -> 83.8 % (two sets of 40), val
+    `cnn` 76.7 -> 77.7 %, train `cnn` 69.2 -> 69.3 %."""
+    gait_trail: int = 30
+    """Matched floor points each track keeps for its walking speed (more than ``gait_window``)."""
+    gait_margin: float = 0.3
+    """Walking-speed difference (m/s) that tells the target from a clone."""
+    gait_min_gap: int = 3
+    """Steps unseen after which the locked track's next match opens a gait check."""
+    gait_probation: int = 40
+    """Steps after that match during which a gait mismatch can move the lock."""
+    gait_candidate_span: int = 5
+    """Steps a newcomer must have been tracked before its walking speed counts."""
+    gait_rate: float = 0.2
+    """EMA rate of the target's walking speed towards a faster measurement."""
+    gait_decay: float = 0.01
+    """EMA rate towards a slower one: a walker slowed by the people ahead keeps its own pace in mind (the
+    estimate follows the target's unhindered speed, not its slowest stretch)."""
+    gait_moving: float = 0.25
+    """Speed (m/s) under which a track is standing: its speed says nothing about who it is."""
 
     def __post_init__(self) -> None:
         _positive(self, "dt", "process_noise", "measurement_std", "initial_velocity_std", "gate_chi2",
                   "appearance_gate", "reid_speed", "grounding_margin", "ambiguity_d2", "robust_d2",
-                  "opponent_process_noise")
+                  "opponent_process_noise", "gait_margin")
         _non_negative(self, "min_measurement_std", "merge_distance", "grounding_tie_tol", "reid_appearance_gate",
                       "rescue_distance", "rescue_bearing", "rescue_range", "birth_density", "release_margin",
-                      "rescue_appearance_gate")
+                      "rescue_appearance_gate", "gait_moving")
         _unit(self, "appearance_weight", "ambiguity_penalty", "reacquire_threshold")
         _unit(self, "coast_velocity_decay", "opponent_velocity_decay", "grounding_rate", "confidence_rate",
-              "coast_confidence_decay", open_low=True)
+              "coast_confidence_decay", "gait_rate", "gait_decay", open_low=True)
         _integers(self, "gallery_size", "n_init", "max_age", "target_max_age", "opponent_max_age", "window",
                   "opponent_n_init")
         _integers(self, "ambiguity_hold", "lock_settle", "resume_gap", "release_unseen", "grounded_release_unseen",
                   minimum=0)
-        _integers(self, "ambiguity_max_unseen", "rescue_max_unseen")
+        _integers(self, "ambiguity_max_unseen", "rescue_max_unseen", "gait_trail", "gait_candidate_span")
+        _integers(self, "gait_window", "gait_min_gap", "gait_probation", minimum=0)
+        if self.gait_trail <= self.gait_window:
+            raise ValueError(f"gait_trail ({self.gait_trail}) must exceed gait_window ({self.gait_window})")
         for name in ("generic_appearance", "cascade", "reacquire_newcomers_only"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")

@@ -22,7 +22,9 @@ Neither kind of lock waits for the deletion. Generic: once the locked track has 
 steps, it moves to a visible newcomer that began within walking reach (``reid_speed``, plus ``release_margin``)
 of where the target was last seen. Described: once it has been unseen ``grounded_release_unseen`` steps, it
 moves to the best-grounded visible newcomer if that one scores within ``grounding_margin`` of the lock and
-beats every other visible track by it.
+beats every other visible track by it. Generic, the gait check (see :meth:`TargetSelector._gait`): a locked
+track matched again after a gap, or held at a crossing, that then walks at another speed than the target
+did gives the lock to the track that walks like the target.
 """
 
 from __future__ import annotations
@@ -64,6 +66,11 @@ class TargetSelector:
         """Tracker step at which the locked track was last matched."""
         self.switches = 0
         self.steps = 0
+        self.gait: float | None = None
+        """The target's walking speed (m/s; see :meth:`_gait`), None until measured."""
+        self._probation: tuple[int, int, np.ndarray] | None = None
+        """While a gait check is open: the step it opened, the step the target was last seen before it and
+        the odometry-frame floor point (2,) where."""
 
     @property
     def mode(self) -> str:
@@ -91,6 +98,8 @@ class TargetSelector:
                 lock = self._maybe_switch(lock, visible)
             elif not self.described and cfg.release_unseen and unseen >= cfg.release_unseen:
                 lock = self._release(lock, visible)
+            if not self.described and cfg.gait_window:
+                lock = self._gait(lock, visible)
         if lock is not None:
             self.last_xy = lock.x[:2].copy()
             self.last_seen_step = lock.last_seen_step
@@ -187,6 +196,67 @@ class TargetSelector:
         self.switches += 1
         self.confidence = float(0.5 + 0.5 * (1.0 - math.exp(-lead / cfg.grounding_margin))) * 0.8
         return best
+
+    def _gait(self, lock: Track, visible: list[Track]) -> Track:
+        """Generic instruction: clones look alike but each walks at its own speed. The target's (``gait``,
+        m/s) is learnt from the locked track's speed over the last ``gait_window`` steps while nothing is
+        in doubt; it follows faster measurements at ``gait_rate`` and slower ones at ``gait_decay``. A check
+        opens when the locked track is matched again after more than ``gait_min_gap`` steps unseen, or while
+        it is held back at a crossing. For ``gait_probation`` steps the track's speed since then is
+        compared with ``gait``. Within ``gait_margin`` closes the check; standing says nothing. Otherwise
+        the lock moves to the visible confirmed track that walks at the target's speed (over at least
+        ``gait_candidate_span`` steps) and whose first match since the target was last seen lies within
+        its walking reach of that spot (``gait`` times the time between, plus ``release_margin``). Until
+        one does, the lock stays."""
+        cfg = self.cfg
+        now = self.steps - 1
+        if lock.visible and lock.last_seen_step - lock.gap_start_step > cfg.gait_min_gap:
+            self._probation = (now, lock.gap_start_step, lock.gap_start_xy.copy())
+        elif lock.ambiguous_steps:  # held back at a crossing: whoever it follows next is checked too
+            self._probation = (now, lock.last_seen_step, lock.last_xy.copy())
+        recent = lock.speed(now - cfg.gait_window, cfg.gait_window) if lock.visible else None
+        if self._probation is None:
+            if not self._walking(recent):
+                return lock
+            rate = cfg.gait_rate if self.gait is None or recent > self.gait else cfg.gait_decay
+            self.gait = recent if self.gait is None else self.gait + rate * (recent - self.gait)
+            return lock
+        start, seen, xy = self._probation
+        if self.gait is None or now - start > cfg.gait_probation:
+            self._probation = None
+            return lock
+        speed = lock.speed(max(start, now - cfg.gait_window), cfg.gait_window)
+        if not self._walking(speed):
+            return lock
+        if abs(speed - self.gait) <= cfg.gait_margin:
+            self._probation = None
+            return lock
+        candidates = []
+        for t in visible:
+            if t.id == lock.id or not t.is_confirmed:
+                continue
+            since = max(seen, t.resumed_step)
+            first = t.first_match(since)
+            other = t.speed(since, cfg.gait_candidate_span)
+            if first is None or other is None or abs(other - self.gait) > cfg.gait_margin:
+                continue
+            reach = max(self.gait, cfg.gait_moving) * (first[0] - seen) * cfg.dt + cfg.release_margin
+            if math.hypot(first[1] - xy[0], first[2] - xy[1]) <= reach:
+                candidates.append((abs(other - self.gait), t))
+        if not candidates:
+            return lock
+        best = min(candidates, key=lambda item: item[0])[1]
+        self.lock_id = best.id
+        self.switches += 1
+        self.confidence = 0.25 * cfg.reacquire_threshold
+        self._probation = None
+        return best
+
+    def _walking(self, speed: float | None) -> bool:
+        """Whether a measured speed (m/s) is a walk that can tell people apart: not standing (under
+        ``gait_moving``) and not faster than anyone walks (``reid_speed`` plus ``gait_margin``: a floor
+        point thrown by occlusion)."""
+        return speed is not None and self.cfg.gait_moving <= speed <= self.cfg.reid_speed + self.cfg.gait_margin
 
     def _maybe_switch(self, lock: Track, visible: list[Track]) -> Track:
         others = [t for t in visible if t.id != lock.id and t.is_confirmed]

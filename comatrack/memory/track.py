@@ -4,6 +4,8 @@ and its appearance gallery."""
 from __future__ import annotations
 
 import enum
+import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,6 +93,13 @@ class Track:
         """Odometry-frame floor point (2,) of the match at ``resumed_step``."""
         self.last_xy = np.array(z[:2], dtype=float)
         """Odometry-frame floor point (2,) of the last matched detection."""
+        self.gap_start_step = step
+        """``last_seen_step`` before the latest match (the step the last gap in its matches began)."""
+        self.gap_start_xy = self.last_xy
+        """``last_xy`` before the latest match."""
+        self.trail: deque[tuple[int, float, float]] = deque([(step, float(z[0]), float(z[1]))],
+                                                            maxlen=cfg.gait_trail)
+        """(step, x, y) of the last matched floor points (odometry frame), for :meth:`speed`."""
         self.birth_xy = np.asarray(detection.floor_xy, dtype=float).copy()
         """Robot-frame floor point (2,) where the track was first seen."""
         self.detection: Detection | None = detection
@@ -134,6 +143,20 @@ class Track:
         be someone seen at ``step`` on another track."""
         return self.resumed_step > step
 
+    def first_match(self, since: int) -> tuple[int, float, float] | None:
+        """(step, x, y) of the first matched floor point kept at or after step ``since`` (None if none)."""
+        return next((p for p in self.trail if p[0] >= since), None)
+
+    def speed(self, since: int, min_span: int) -> float | None:
+        """Walking speed (m/s): the straight-line displacement between the first and the last matched floor
+        point at or after step ``since``, over the time between; ``None`` if they span fewer than
+        ``min_span`` steps."""
+        first = self.first_match(since)
+        last = self.trail[-1]
+        if first is None or last[0] - first[0] < min_span:
+            return None
+        return math.hypot(last[1] - first[1], last[2] - first[2]) / ((last[0] - first[0]) * self.cfg.dt)
+
     # -- appearance --------------------------------------------------------------------------------------
     @property
     def gallery(self) -> np.ndarray:
@@ -174,8 +197,10 @@ class Track:
         self.kf.update(np.asarray(z, dtype=float).reshape(2, 1), H=self.model.H)
         self.hits += 1
         self.time_since_update = 0
+        self.gap_start_step, self.gap_start_xy = self.last_seen_step, self.last_xy
         self.last_seen_step = step
         self.last_xy = np.array(z[:2], dtype=float)
+        self.trail.append((step, float(z[0]), float(z[1])))
         self.detection = detection
         self.match_d2 = float(d2)
         self.match_app = app
