@@ -163,12 +163,17 @@ class TargetSelector:
             start = float(np.linalg.norm(t.resumed_xy - lock.last_xy))
             if start <= cfg.reid_speed * (t.resumed_step - seen) * cfg.dt + cfg.release_margin:
                 candidates.append((start, t))
+        return self._move_lock(lock, candidates)
+
+    def _move_lock(self, lock: Track, candidates: list[tuple[float, Track]]) -> Track:
+        """Move the lock to the candidate with the smallest key, with a weak confidence (a quarter of
+        ``reacquire_threshold``); keep ``lock`` when there is none."""
         if not candidates:
             return lock
         best = min(candidates, key=lambda item: item[0])[1]
         self.lock_id = best.id
         self.switches += 1
-        self.confidence = 0.25 * cfg.reacquire_threshold
+        self.confidence = 0.25 * self.cfg.reacquire_threshold
         return best
 
     def _release_grounded(self, lock: Track, visible: list[Track]) -> Track:
@@ -243,14 +248,10 @@ class TargetSelector:
             reach = max(self.gait, cfg.gait_moving) * (first[0] - seen) * cfg.dt + cfg.release_margin
             if math.hypot(first[1] - xy[0], first[2] - xy[1]) <= reach:
                 candidates.append((abs(other - self.gait), t))
-        if not candidates:
-            return lock
-        best = min(candidates, key=lambda item: item[0])[1]
-        self.lock_id = best.id
-        self.switches += 1
-        self.confidence = 0.25 * cfg.reacquire_threshold
-        self._probation = None
-        return best
+        moved = self._move_lock(lock, candidates)
+        if moved is not lock:
+            self._probation = None
+        return moved
 
     def _walking(self, speed: float | None) -> bool:
         """Whether a measured speed (m/s) is a walk that can tell people apart: not standing (under
