@@ -181,10 +181,10 @@ class KalmanMemoryConfig:
     """Generic instruction: steps over which the locked track's walking speed is measured for the gait
     check (0: off). The clones of AT look alike but walk at their own speeds; when the locked track is
     matched again after a gap or held at a crossing, a track that then walks at another speed than the
-    target's is a clone, and the lock moves to the newcomer that walks like the target (see
-    :meth:`TargetSelector._gait`). Replays of 40 expert-driven AT episodes, steps on the target: val
-    `oracle` 88.6 -> 90.4 %, train `oracle` 80.9 -> 84.0 % and 79.3 -> 83.8 % (two sets of 40), val
-    `cnn` 76.7 -> 77.7 %, train `cnn` 69.2 -> 69.3 %."""
+    target's is a clone, and the lock moves to the track that walks like the target (see
+    :meth:`TargetSelector._gait`). Replays of expert-driven AT episodes, steps on the target: val
+    `oracle` (40) 88.6 -> 90.8 %, train `oracle` 80.9 -> 85.2 % (episodes 0-39) and 79.3 -> 85.1 %
+    (40-99), val `cnn` 76.7 -> 78.8 %, train `cnn` 69.2 -> 69.7 %."""
     gait_trail: int = 30
     """Matched floor points each track keeps for its walking speed (more than ``gait_window``)."""
     gait_margin: float = 0.3
