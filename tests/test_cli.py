@@ -89,8 +89,30 @@ def test_resume_keeps_records_of_other_overrides_apart(tmp_path):
         run_label(BenchConfig(suite="duel-competitive", policy="classical"))
     log = tmp_path / "episodes.jsonl"
     log.write_text(json.dumps({"episode_index": 0, "episode_hash": "abc", "policy": run_label(base)}) + "\n")
-    assert set(_done(log, ["abc"], run_label(base))) == {0}
-    assert _done(log, ["abc"], run_label(swapped)) == {}
+    assert set(_done(log, lambda index: "abc", 1, run_label(base))) == {0}
+    assert _done(log, lambda index: "abc", 1, run_label(swapped)) == {}
+
+
+def test_resume_fingerprints_only_the_episodes_it_has_records_of(tmp_path):
+    """A fresh run of generated (val/train) episodes must not generate every episode in the main process
+    just to compare hashes: only indices with a record of this run's policy are fingerprinted."""
+    from comatrack.sim.bench import _done
+
+    log = tmp_path / "episodes.jsonl"
+    asked: list[int] = []
+
+    def fingerprint(index: int) -> str:
+        asked.append(index)
+        return f"h{index}"
+
+    assert _done(log, fingerprint, 100, "p") == {} and asked == []  # no records: nothing generated
+    records = [{"episode_index": 3, "episode_hash": "h3", "policy": "p"},
+               {"episode_index": 5, "episode_hash": "stale", "policy": "p"},
+               {"episode_index": 7, "episode_hash": "h7", "policy": "other"},
+               {"episode_index": 200, "episode_hash": "h200", "policy": "p"}]
+    log.write_text("".join(json.dumps(r) + "\n" for r in records))
+    assert set(_done(log, fingerprint, 100, "p")) == {3}
+    assert sorted(asked) == [3, 5]
 
 
 def test_a_one_worker_bench_runs_torch_on_one_thread_as_each_spawned_worker_does(tmp_path, episodes_file):

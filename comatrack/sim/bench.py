@@ -224,14 +224,20 @@ def read_records(path: Path) -> list[dict[str, Any]]:
     return records
 
 
-def _done(path: Path, fingerprints: list[str], policy: str) -> dict[int, dict[str, Any]]:
-    """Records of ``path`` that belong to this run: same episode content at the same index, same policy."""
-    def ours(record: dict[str, Any]) -> bool:
-        index = record["episode_index"]
-        return (0 <= index < len(fingerprints) and record.get("episode_hash") == fingerprints[index]
-                and record.get("policy") == policy)
+def _done(path: Path, fingerprint: Callable[[int], str], total: int, policy: str) -> dict[int, dict[str, Any]]:
+    """Records of ``path`` that belong to this run: same policy, an index below ``total`` and the same
+    episode content there. ``fingerprint(index)`` is asked only for indices that have such a record, so a
+    fresh run of generated episodes does not generate them all first (duel-random val: about 3.5 s each)."""
+    hashes: dict[int, str] = {}
 
-    return {r["episode_index"]: r for r in read_records(path) if ours(r)}
+    def same_episode(index: int, episode_hash: Any) -> bool:
+        if index not in hashes:
+            hashes[index] = fingerprint(index)
+        return episode_hash == hashes[index]
+
+    return {r["episode_index"]: r for r in read_records(path)
+            if 0 <= r["episode_index"] < total and r.get("policy") == policy
+            and same_episode(r["episode_index"], r.get("episode_hash"))}
 
 
 def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
@@ -270,9 +276,10 @@ def _run(config: BenchConfig, out: Path, progress: bool) -> dict[str, Any]:
     log = out / "episodes.jsonl"
     probe = TrackEnv(suite=config.suite, split=config.split, episodes=config.episodes_file, sensors="none")
     total = len(probe.episodes) if config.episodes is None else min(config.episodes, len(probe.episodes))
-    fingerprints = [episode_fingerprint(probe.episodes[i]) for i in range(total)]
-    probe.close()
-    done = _done(log, fingerprints, run_label(config))
+    try:
+        done = _done(log, lambda index: episode_fingerprint(probe.episodes[index]), total, run_label(config))
+    finally:
+        probe.close()
     if log.exists() and len(log.read_text().splitlines()) != len(done):
         # records of other episode content or another policy: set the file aside, keep what still holds
         log.replace(log.with_suffix(".jsonl.old"))
