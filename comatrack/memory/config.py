@@ -76,7 +76,7 @@ class KalmanMemoryConfig:
     `cnn` detector's floor points are noisier than the oracle's, so a crossing takes longer to separate:
     with 16 instead of 8, AT replays (40 expert-driven episodes each, steps on the target) went 78.8 ->
     80.4 % (val `cnn`) and 69.7 -> 72.4 % (train `cnn`), val and train `oracle` and both DT val
-    recordings stayed the same (90.8, 85.2, 95.3, 94.1 %); 12-24 all gained on `cnn`."""
+    recordings stayed the same (90.8, 85.2, 95.3, 94.1 %); 12-20 also gained on both `cnn` recordings."""
     ambiguity_max_unseen: int = 3
     """Only tracks seen within this many steps can make a match ambiguous (a held track also beyond it, but
     only the match of a track held with it)."""
