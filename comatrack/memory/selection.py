@@ -219,8 +219,8 @@ class TargetSelector:
             self._probation = (now, lock.gap_start_step, lock.gap_start_xy.copy())
         elif lock.ambiguous_steps:  # held back at a crossing: whoever it follows next is checked too
             self._probation = (now, lock.last_seen_step, lock.last_xy.copy())
-        recent = lock.speed(now - cfg.gait_window, cfg.gait_window) if lock.visible else None
         if self._probation is None:
+            recent = lock.speed(now - cfg.gait_window, cfg.gait_window) if lock.visible else None
             if not self._walking(recent):
                 return lock
             rate = cfg.gait_rate if self.gait is None or recent > self.gait else cfg.gait_decay

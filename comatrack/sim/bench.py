@@ -227,17 +227,10 @@ def read_records(path: Path) -> list[dict[str, Any]]:
 def _done(path: Path, fingerprint: Callable[[int], str], total: int, policy: str) -> dict[int, dict[str, Any]]:
     """Records of ``path`` that belong to this run: same policy, an index below ``total`` and the same
     episode content there. ``fingerprint(index)`` is asked only for indices that have such a record, so a
-    fresh run of generated episodes does not generate them all first (duel-random val: about 3.5 s each)."""
-    hashes: dict[int, str] = {}
-
-    def same_episode(index: int, episode_hash: Any) -> bool:
-        if index not in hashes:
-            hashes[index] = fingerprint(index)
-        return episode_hash == hashes[index]
-
+    fresh run of generated episodes does not generate them all first (duel-random val: about 6 s each)."""
     return {r["episode_index"]: r for r in read_records(path)
             if 0 <= r["episode_index"] < total and r.get("policy") == policy
-            and same_episode(r["episode_index"], r.get("episode_hash"))}
+            and r.get("episode_hash") == fingerprint(r["episode_index"])}
 
 
 def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
