@@ -154,6 +154,12 @@ def test_stochastic_chain_log_prob_matches_direct_gaussian_and_moves_with_weight
     reference = direct_log_prob(model, chain, model.normalize_condition(cond), 0.2)
     assert torch.allclose(log_prob, reference, rtol=1e-5, atol=1e-3)
     assert torch.allclose(model.log_prob(chain, cond, 0.2), reference, rtol=1e-5, atol=1e-3)
+    steps = model.step_log_probs(chain, cond, 0.2)  # per Euler step: the transitions, without the x_0 prior
+    prior = torch.distributions.Normal(0.0, 1.0).log_prob(chain[:, 0]).sum(-1)
+    assert steps.shape == (6, 5) and torch.allclose(prior + steps.sum(1), reference, rtol=1e-5, atol=1e-3)
+    # at temperature 0 the chain starts from the noise mean (the deployed proposer's start)
+    _, cold, _ = model.sample_stochastic(cond, 5, 0.2, torch.Generator().manual_seed(6), temperature=0.0)
+    assert torch.all(cold[:, 0] == 0) and not torch.allclose(cold[:, 1:], chain[:, 1:])
     # new weights: a different log-probability of the same chain, with a gradient for GRPO
     other = small_model(seed=1)  # same (identity) normaliser, other weights
     new = other.log_prob(chain, cond, 0.2)

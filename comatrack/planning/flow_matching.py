@@ -133,6 +133,16 @@ def chain_log_prob(velocity: VelocityFn, chain: torch.Tensor, cond: torch.Tensor
     ``chain`` (B, K+1, d): ``x_0`` then each step's state. ``= log N(x_0; 0, I) + sum_k log N(x_{k+1};
     x_k + v(x_k, t_k, cond) / K, sigma_k^2 I)``.
     """
+    B = chain.shape[0]
+    prior = _gaussian_log_density(chain[:, 0], torch.zeros_like(chain[:, 0]), torch.ones(B, 1, device=chain.device))
+    return prior + chain_step_log_probs(velocity, chain, cond, noise_std).sum(dim=1)
+
+
+def chain_step_log_probs(velocity: VelocityFn, chain: torch.Tensor, cond: torch.Tensor,
+                         noise_std: float | torch.Tensor) -> torch.Tensor:
+    """Per-step transition log-densities (B, K) ``log N(x_{k+1}; x_k + v(x_k, t_k, cond) / K, sigma_k^2 I)``
+    of chains (B, K+1, d) (differentiable): each Euler step is one Gaussian action, so a policy-gradient
+    ratio can be taken per step (DDPO / Flow-GRPO style) instead of over the whole chain."""
     n_steps = chain.shape[1] - 1
     std = _noise_schedule(noise_std, n_steps, chain.device)
     grid = time_grid(n_steps, chain.device)
@@ -142,5 +152,4 @@ def chain_log_prob(velocity: VelocityFn, chain: torch.Tensor, cond: torch.Tensor
     cond_rep = cond.repeat_interleave(n_steps, dim=0)
     mean = x_prev + velocity(x_prev, t, cond_rep) / n_steps
     steps = _gaussian_log_density(chain[:, 1:].reshape(B * n_steps, d), mean, std.repeat(B)[:, None])
-    prior = _gaussian_log_density(chain[:, 0], torch.zeros_like(chain[:, 0]), torch.ones(B, 1, device=chain.device))
-    return prior + steps.reshape(B, n_steps).sum(dim=1)
+    return steps.reshape(B, n_steps)

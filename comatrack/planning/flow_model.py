@@ -20,7 +20,7 @@ from torch.nn import functional as F
 from comatrack.contract import N_WAYPOINTS
 from comatrack.planning import _checks
 from comatrack.planning.condition import ConditionConfig
-from comatrack.planning.flow_matching import chain_log_prob, stochastic_sample, time_grid
+from comatrack.planning.flow_matching import chain_log_prob, chain_step_log_probs, stochastic_sample, time_grid
 
 CHECKPOINT_FORMAT = "comatrack.flow_waypoints/1"
 
@@ -151,15 +151,25 @@ class FlowWaypointModel(nn.Module):
         return self.to_waypoints(x1).reshape(conditions.shape[0], n_samples, self.config.horizon, 3)
 
     def sample_stochastic(self, conditions: torch.Tensor, n_steps: int, noise_std: float | torch.Tensor,
-                          generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Noisy chain for GRPO: ``(waypoints (B, H, 3), chain (B, K+1, d) normalised, log_prob (B,))``."""
+                          generator: torch.Generator | None = None, temperature: float = 1.0
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Noisy chain for GRPO: ``(waypoints (B, H, 3), chain (B, K+1, d) normalised, log_prob (B,))``;
+        ``temperature`` scales the initial noise as in :meth:`sample` (0: start from the noise mean, as the
+        deployed proposer does, so only the per-step noise explores)."""
         cond = self.normalize_condition(conditions)
-        chain, log_prob = stochastic_sample(self, self.noise(cond.shape[0], generator), cond, n_steps, noise_std, generator)
+        x0 = temperature * self.noise(cond.shape[0], generator)
+        chain, log_prob = stochastic_sample(self, x0, cond, n_steps, noise_std, generator)
         return self.to_waypoints(chain[:, -1]), chain, log_prob
 
     def log_prob(self, chain: torch.Tensor, conditions: torch.Tensor, noise_std: float | torch.Tensor) -> torch.Tensor:
         """Log-probability (B,) of normalised chains (B, K+1, d) under the current weights (differentiable)."""
         return chain_log_prob(self, chain, self.normalize_condition(conditions), noise_std)
+
+    def step_log_probs(self, chain: torch.Tensor, conditions: torch.Tensor,
+                       noise_std: float | torch.Tensor) -> torch.Tensor:
+        """Per-step transition log-densities (B, K) of normalised chains (see
+        :func:`~comatrack.planning.flow_matching.chain_step_log_probs`; differentiable)."""
+        return chain_step_log_probs(self, chain, self.normalize_condition(conditions), noise_std)
 
 
 def save_checkpoint(model: FlowWaypointModel, path: str | Path, condition: ConditionConfig | None = None,

@@ -36,7 +36,7 @@ class FlowProposerConfig:
     """Scale of the initial noise of :meth:`FlowProposer.propose`: 0 (default) integrates the flow from the
     noise mean, one deterministic plan per input, which drives better than random samples (STT val, 12
     episodes, classical perception: SR 58 vs 42 at 1); 1 samples the trained distribution.
-    :meth:`FlowProposer.propose_stochastic` always starts from full noise."""
+    :meth:`FlowProposer.propose_stochastic` takes its own temperature (1 unless given; GRPO rollouts use 0)."""
     condition: ConditionConfig = field(default_factory=ConditionConfig)
     """Condition layout, used when the checkpoint does not carry one."""
     seek_sight: bool = True
@@ -127,11 +127,10 @@ class FlowProposer:
         encoded = [self._encode_one(i) for i in inputs]
         self.last_error = next((why for _, why in encoded if why is not None), None)
         self.last_deferred = np.zeros(len(inputs), dtype=bool)
-        if self._sight is not None:
-            for k, (vec, _) in enumerate(encoded):
-                plan = None if vec is None else self._sight.sight_plan(inputs[k])
-                if plan is not None:
-                    out[k], self.last_deferred[k] = plan, True
+        for k, (vec, _) in enumerate(encoded):
+            plan = None if vec is None else self._sight_plan(inputs[k])
+            if plan is not None:
+                out[k], self.last_deferred[k] = plan, True
         good = [k for k, (vec, _) in enumerate(encoded) if vec is not None and not self.last_deferred[k]]
         if good:
             conditions = torch.as_tensor(np.stack([encoded[k][0] for k in good]))
@@ -140,16 +139,30 @@ class FlowProposer:
             out[good] = samples.numpy().astype(float)
         return out
 
-    def propose_stochastic(self, inputs: Sequence[ProposerInput], noise_std: float) -> StochasticProposal:
+    def fallback_plan(self, inputs: ProposerInput) -> np.ndarray | None:
+        """The plan :meth:`propose` returns *instead of* a flow sample for ``inputs``: the stand-still plan
+        when they cannot be encoded, pursuit's viewpoint plan when walls hide the target (``seek_sight``);
+        ``None`` when the flow samples (what GRPO rollouts explore and train)."""
+        if self._encode_one(inputs)[0] is None:
+            return hold_waypoints(self.model.config.horizon)
+        return self._sight_plan(inputs)
+
+    def _sight_plan(self, inputs: ProposerInput) -> np.ndarray | None:
+        return None if self._sight is None else self._sight.sight_plan(inputs)
+
+    def propose_stochastic(self, inputs: Sequence[ProposerInput], noise_std: float,
+                           temperature: float = 1.0) -> StochasticProposal:
         """Noisy Euler chains with their log-probabilities (see :mod:`~comatrack.planning.flow_matching`);
-        raises ``ValueError`` on unusable inputs (training code must not sample from garbage)."""
+        ``temperature`` scales the initial noise (0: from the noise mean, like :meth:`propose` at the
+        default temperature). Raises ``ValueError`` on unusable inputs (training code must not sample from
+        garbage)."""
         encoded = [self._encode_one(i) for i in inputs]
         for _, why in encoded:
             if why is not None:
                 raise ValueError(why)
         conditions = torch.as_tensor(np.stack([vec for vec, _ in encoded]))
         waypoints, chain, log_prob = self.model.sample_stochastic(conditions, self.config.n_steps, noise_std,
-                                                                  self._generator)
+                                                                  self._generator, temperature=temperature)
         return StochasticProposal(waypoints.numpy().astype(float), chain, log_prob, conditions, float(noise_std))
 
     def log_prob(self, proposal: StochasticProposal, model: FlowWaypointModel | None = None) -> torch.Tensor:
