@@ -21,10 +21,8 @@ weights of an uninterrupted run (all randomness comes from the saved generator).
 from __future__ import annotations
 
 import argparse
-import csv
 import hashlib
 import math
-import os
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -33,15 +31,18 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from comatrack.learning import runs
 from comatrack.learning.collect import load_dataset
+from comatrack.learning.runs import log_path, state_path
 from comatrack.planning.condition import ConditionConfig
 from comatrack.planning.flow_matching import ConditionalFlowMatcher
-from comatrack.planning.flow_model import FlowModelConfig, FlowWaypointModel, save_checkpoint
+from comatrack.planning.flow_model import FlowModelConfig, FlowWaypointModel
 from comatrack.planning.flow_train import FlowTrainConfig
 
 STATE_FORMAT = "comatrack.flow_sft_state/1"
 RESUME_KEYS = ("epochs", "batch", "lr", "weight_decay", "sigma", "grad_clip", "seed", "hidden", "depth")
 """Arguments a resumed run must share with the run it continues."""
+LOG_FIELDS = ("epoch", "steps", "loss", "lr", "seconds")
 
 
 @dataclass
@@ -80,12 +81,9 @@ class SFTArgs:
     """no progress bar"""
 
 
-def state_path(out: str | Path) -> Path:
-    return Path(str(out) + ".state.pt")
-
-
-def log_path(out: str | Path) -> Path:
-    return Path(out).with_suffix(".csv")
+def load_state(path: str | Path) -> dict[str, Any]:
+    """The resume state at ``path`` (``weights_only=True``); ``ValueError`` if it is corrupt or foreign."""
+    return runs.load_state(path, STATE_FORMAT, "SFT")
 
 
 def _fingerprint(conditions: np.ndarray, waypoints: np.ndarray) -> str:
@@ -93,41 +91,6 @@ def _fingerprint(conditions: np.ndarray, waypoints: np.ndarray) -> str:
     digest.update(np.ascontiguousarray(conditions).tobytes())
     digest.update(np.ascontiguousarray(waypoints).tobytes())
     return digest.hexdigest()[:16]
-
-
-def _atomic_save(payload: Any, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-
-
-def _atomic_checkpoint(model: FlowWaypointModel, path: Path, condition: ConditionConfig, extra: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    save_checkpoint(model, tmp, condition, extra)
-    os.replace(tmp, path)
-
-
-def load_state(path: str | Path) -> dict[str, Any]:
-    """The resume state at ``path`` (``weights_only=True``); ``ValueError`` if it is corrupt or foreign."""
-    path = Path(path)
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise
-    except Exception as error:  # truncated zip, garbage bytes, disallowed pickled objects
-        raise ValueError(f"{path} is not a readable SFT resume state (corrupt or truncated?): {error}") from error
-    if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
-        raise ValueError(f"{path} is not a {STATE_FORMAT} resume state")
-    return state
-
-
-def _write_log(path: Path, rows: list[dict[str, Any]]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=["epoch", "steps", "loss", "lr", "seconds"])
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
 
 
 def train(args: SFTArgs) -> dict[str, Any]:
@@ -171,12 +134,7 @@ def train(args: SFTArgs) -> dict[str, Any]:
     run_args = {key: getattr(args, key) for key in RESUME_KEYS}
     if args.resume and state_path(out).exists():
         state = load_state(state_path(out))
-        stored = state["args"]
-        changed = [f"{key} (checkpoint {stored.get(key)!r}, now {run_args[key]!r})" for key in RESUME_KEYS
-                   if stored.get(key) != run_args[key]]
-        if changed:
-            raise ValueError(f"{state_path(out)} was trained with other arguments: {', '.join(changed)}; "
-                             f"rerun without --resume to start over")
+        runs.require_same_arguments(state_path(out), state["args"], run_args)
         if state["data"] != fingerprint:
             raise ValueError(f"{state_path(out)} was trained on other data (fingerprint {state['data']}, "
                              f"now {fingerprint}); rerun without --resume to start over")
@@ -219,13 +177,13 @@ def train(args: SFTArgs) -> dict[str, Any]:
         if progress is not None:
             progress.set_postfix(epoch=epoch + 1, loss=f"{mean:.4f}")
         model.eval()
-        _atomic_checkpoint(model, out, condition, {"epoch": epoch + 1, "samples": n, "data": fingerprint,
+        runs.save_proposer(model, out, condition, {"epoch": epoch + 1, "samples": n, "data": fingerprint,
                                                    "args": run_args})
-        _atomic_save({"format": STATE_FORMAT, "epoch": epoch + 1, "args": run_args, "data": fingerprint,
-                      "model": model.state_dict(), "optimizer": optimiser.state_dict(),
-                      "schedule": schedule.state_dict(), "generator": generator.get_state(), "log": rows},
-                     state_path(out))
-        _write_log(log_path(out), rows)
+        runs.save_state({"format": STATE_FORMAT, "epoch": epoch + 1, "args": run_args, "data": fingerprint,
+                         "model": model.state_dict(), "optimizer": optimiser.state_dict(),
+                         "schedule": schedule.state_dict(), "generator": generator.get_state(), "log": rows},
+                        state_path(out))
+        runs.write_log(log_path(out), rows, LOG_FIELDS)
         model.train()
     if progress is not None:
         progress.close()
@@ -235,7 +193,8 @@ def train(args: SFTArgs) -> dict[str, Any]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="comatrack train", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="comatrack train", description="Fine-tune the flow waypoint proposer: "
+                                     "sft on data from comatrack collect, grpo in closed loop.")
     sub = parser.add_subparsers(dest="what", required=True)
     sft = sub.add_parser("sft", help="supervised fine-tuning of the flow proposer on collected data")
     defaults = SFTArgs()
@@ -250,6 +209,9 @@ def _parser() -> argparse.ArgumentParser:
         else:
             value = getattr(defaults, f.name)
             sft.add_argument(flag, type=type(value), default=value, help=f"{_HELP[f.name]} (default {value})")
+    from comatrack.learning import grpo
+
+    grpo.add_arguments(sub.add_parser("grpo", help="GRPO of the flow proposer in closed loop (after SFT)"))
     return parser
 
 
@@ -264,6 +226,10 @@ _HELP = {"epochs": "passes over the data", "batch": "samples per optimiser step"
 
 def main(argv: Sequence[str] | None = None) -> int:
     namespace = _parser().parse_args(argv)
+    if namespace.what == "grpo":
+        from comatrack.learning import grpo
+
+        return grpo.run(namespace)
     values = {f.name: getattr(namespace, f.name) for f in fields(SFTArgs)}
     try:
         result = train(SFTArgs(**values))
