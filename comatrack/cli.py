@@ -1,5 +1,5 @@
 """The ``comatrack`` command line: ``bench``, ``ablate``, ``episodes generate``, ``video``, ``report``,
-``compare``, ``eval-perception``, ``train-perception``, ``collect`` and ``train sft``."""
+``compare``, ``eval-perception``, ``train-perception``, ``collect``, ``train sft`` and ``train grpo``."""
 
 from __future__ import annotations
 
@@ -157,7 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
             ("eval-perception", "precision/recall, floor error, re-ID and grounding of the perception families"),
             ("train-perception", "train the learned detector, crop and text encoders from simulator frames"),
             ("collect", "record expert-labelled proposer data through the real perception and memory"),
-            ("train", "train sft: fine-tune the flow proposer on collected data")):
+            ("train", "train sft | grpo: fine-tune the flow proposer on collected data, or by GRPO in closed loop")):
         sub.add_parser(name, help=f"{text} (see comatrack {name} --help)")
 
     report = sub.add_parser("report", help="one Markdown table from the summary.json of bench runs")
