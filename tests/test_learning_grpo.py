@@ -132,3 +132,23 @@ def test_cli_trains_and_reports_bad_arguments(tmp_path, capsys) -> None:
     assert main(["train", "grpo", "--out", str(tmp_path / "g.pt"), "--iterations", "1", "--episodes", "1",
                  "--group", "2", "--max-steps", "5", "--quiet"]) == 0
     assert "trained 1 iteration(s)" in capsys.readouterr().out and (tmp_path / "g.pt").exists()
+
+
+def test_start_states_take_the_suites_in_turn_and_the_competitive_one_runs_two_pipelines(tmp_path, monkeypatch) -> None:
+    from comatrack.learning import grpo
+
+    built = []
+    original = grpo._Envs.__call__
+
+    def spy(self, suite, episode):
+        built.append((suite, episode.opponent is not None))
+        env = original(self, suite, episode)
+        if suite == "duel-competitive":
+            assert env.opponent_policy_arg is self.opponent and self.opponent is not None
+            assert self.opponent.proposer.model is self.policy.proposer.flow.model  # self-play on the trained weights
+        return env
+
+    monkeypatch.setattr(grpo._Envs, "__call__", spy)
+    result = train(tiny(tmp_path, "mixed", suite="stt,duel-competitive", iterations=1, episodes=2, max_steps=6))
+    assert built == [("stt", False), ("duel-competitive", True)]
+    assert result["rows"][0]["rollouts"] == 4 and result["rows"][0]["samples"] > 0
