@@ -19,8 +19,9 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
 
 
 def norm2(x: float, y: float) -> float:
-    """Length of the vector (x, y) with ``np.linalg.norm``'s arithmetic (the square root of the dot
-    product), without a numpy call: cheaper for the scalar loops of the stages."""
+    """Length of the vector (x, y) as the square root of the dot product, without a numpy call: cheaper
+    for the scalar loops of the stages. ``np.linalg.norm`` gives the same, or on CPUs where numpy fuses
+    the dot product's multiply-add (FMA), a result one unit in the last place away."""
     return math.sqrt(x * x + y * y)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import math
 from pathlib import Path
 
 import numpy as np
@@ -353,8 +354,9 @@ def test_passthrough_filter() -> None:
 
 
 def test_scalar_kinematics_equal_the_vectorised_formulas_bit_for_bit() -> None:
-    """rollout, waypoints_to_velocities, unwrap_headings and geometry.norm2 loop over Python floats; they
-    must give exactly what the array formulas of the model give (the MPC's certificates compare them)."""
+    """rollout, waypoints_to_velocities and unwrap_headings loop over Python floats; they must give exactly
+    what the array formulas of the model give (the MPC's certificates compare them). geometry.norm2 is
+    np.linalg.norm's formula: equal, or one ulp away where numpy's dot product uses FMA."""
     from comatrack.geometry import norm2, wrap_angle
     from comatrack.planning.kinematics import unwrap_headings
 
@@ -381,7 +383,7 @@ def test_scalar_kinematics_equal_the_vectorised_formulas_bit_for_bit() -> None:
         assert np.array_equal(waypoints_to_velocities(w, 0.2), inverse_arrays(w, 0.2))
         assert np.array_equal(unwrap_headings(w), np.cumsum(wrap_angle(np.diff(np.concatenate([[0.0], w[:, 2]])))))
         x, y = (float(v) for v in rng.normal(size=2) * rng.uniform(0.01, 100.0))
-        assert norm2(x, y) == float(np.linalg.norm(np.array([x, y])))
+        assert abs(norm2(x, y) - float(np.linalg.norm(np.array([x, y])))) <= math.ulp(norm2(x, y))
 
 
 def test_vectorised_point_selection_matches_per_step_selection() -> None:
