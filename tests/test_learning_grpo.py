@@ -137,7 +137,7 @@ def test_cli_trains_and_reports_bad_arguments(tmp_path, capsys) -> None:
 def test_start_states_take_the_suites_in_turn_and_the_competitive_one_runs_two_pipelines(tmp_path, monkeypatch) -> None:
     from comatrack.learning import grpo
 
-    built = []
+    built, opponents = [], []
     original = grpo._Envs.__call__
 
     def spy(self, suite, episode):
@@ -145,10 +145,11 @@ def test_start_states_take_the_suites_in_turn_and_the_competitive_one_runs_two_p
         env = original(self, suite, episode)
         if suite == "duel-competitive":
             assert env.opponent_policy_arg is self.opponent and self.opponent is not None
-            assert self.opponent.proposer.model is self.policy.proposer.flow.model  # self-play on the trained weights
+            opponents.append(self.opponent)
         return env
 
     monkeypatch.setattr(grpo._Envs, "__call__", spy)
     result = train(tiny(tmp_path, "mixed", suite="stt,duel-competitive", iterations=1, episodes=2, max_steps=6))
     assert built == [("stt", False), ("duel-competitive", True)]
+    assert opponents and opponents[0].proposer.model is result["model"]  # self-play on the trained weights
     assert result["rows"][0]["rollouts"] == 4 and result["rows"][0]["samples"] > 0

@@ -262,7 +262,7 @@ class _Envs:
     """One environment per suite, built on first use (the competitive one with the opponent pipeline)."""
 
     def __init__(self, split: str, policy: TrackingPolicy, opponent: TrackingPolicy | None) -> None:
-        self.split, self.policy, self.opponent, self.envs = split, policy, opponent, {}
+        self.split, self.opponent, self.envs = split, opponent, {}
         self.segmentation = policy.config.detector is not None and policy.config.detector.name == "oracle"
 
     def __call__(self, suite: str, episode: Any) -> Any:

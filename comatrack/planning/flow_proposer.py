@@ -122,16 +122,17 @@ class FlowProposer:
     def propose_batch(self, inputs: Sequence[ProposerInput]) -> np.ndarray:
         """Waypoints (B, H, 3); unusable inputs get the stand-still plan (and set ``last_error``), inputs
         whose target walls hide get pursuit's viewpoint plan (with ``seek_sight``)."""
-        H = self.model.config.horizon
-        out = np.repeat(hold_waypoints(H)[None], len(inputs), axis=0)
+        out = np.zeros((len(inputs), self.model.config.horizon, 3))
         encoded = [self._encode_one(i) for i in inputs]
         self.last_error = next((why for _, why in encoded if why is not None), None)
         self.last_deferred = np.zeros(len(inputs), dtype=bool)
+        good = []
         for k, (vec, _) in enumerate(encoded):
-            plan = None if vec is None else self._sight_plan(inputs[k])
-            if plan is not None:
-                out[k], self.last_deferred[k] = plan, True
-        good = [k for k, (vec, _) in enumerate(encoded) if vec is not None and not self.last_deferred[k]]
+            plan = self._plan_instead(inputs[k], vec)
+            if plan is None:
+                good.append(k)
+            else:
+                out[k], self.last_deferred[k] = plan, vec is not None
         if good:
             conditions = torch.as_tensor(np.stack([encoded[k][0] for k in good]))
             samples = self.model.sample(conditions, self.config.n_steps, self._generator,
@@ -143,11 +144,12 @@ class FlowProposer:
         """The plan :meth:`propose` returns *instead of* a flow sample for ``inputs``: the stand-still plan
         when they cannot be encoded, pursuit's viewpoint plan when walls hide the target (``seek_sight``);
         ``None`` when the flow samples (what GRPO rollouts explore and train)."""
-        if self._encode_one(inputs)[0] is None:
-            return hold_waypoints(self.model.config.horizon)
-        return self._sight_plan(inputs)
+        return self._plan_instead(inputs, self._encode_one(inputs)[0])
 
-    def _sight_plan(self, inputs: ProposerInput) -> np.ndarray | None:
+    def _plan_instead(self, inputs: ProposerInput, condition: np.ndarray | None) -> np.ndarray | None:
+        """The stand-still plan without a ``condition``, else the viewpoint plan or ``None``."""
+        if condition is None:
+            return hold_waypoints(self.model.config.horizon)
         return None if self._sight is None else self._sight.sight_plan(inputs)
 
     def propose_stochastic(self, inputs: Sequence[ProposerInput], noise_std: float,
