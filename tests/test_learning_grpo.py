@@ -111,11 +111,46 @@ def test_training_moves_the_weights_and_a_resumed_run_ends_where_an_uninterrupte
     assert torch.equal(flat(resumed["model"]), flat(full["model"]))
 
 
+def test_held_out_scores_make_a_curve_from_the_initial_weights_and_never_change_the_weights(tmp_path) -> None:
+    import csv
+
+    from comatrack.learning.grpo import HeldOutEvaluation
+
+    plain = train(tiny(tmp_path, "plain"))
+    scored = dict(eval_every=2, eval_episodes=1)  # before iteration 1 and after iteration 2
+    first = train(tiny(tmp_path, "scored", stop_after=1, **scored))
+    assert [row["iteration"] for row in first["rows"]] == [0, 1]
+    resumed = train(tiny(tmp_path, "scored", resume=True, **scored))
+    assert torch.equal(flat(resumed["model"]), flat(plain["model"]))  # scoring draws from no training stream
+    rows = resumed["rows"]
+    assert [row["iteration"] for row in rows] == [0, 1, 2] and rows[0]["rollouts"] == 0
+    assert ["eval_SR" in row for row in rows] == [True, False, True]
+    assert all(row["eval_episodes"] == 1 and 0.0 <= float(row["eval_TR"]) <= 100.0 for row in rows[::2])
+    with open(tmp_path / "scored.csv", newline="") as handle:
+        logged = list(csv.DictReader(handle))
+    assert [r["eval_SR"] for r in logged] == [row.get("eval_SR", "") for row in rows] and logged[0]["loss"] == ""
+
+    # the same weights score the same on the held-out episodes (fixed episodes, no exploration noise)
+    evaluation = HeldOutEvaluation(tiny(tmp_path, "again", **scored), ["stt"], resumed["model"])
+    try:
+        again = [{k: v for k, v in evaluation().items() if k != "eval_seconds"} for _ in range(2)]
+    finally:
+        evaluation.close()
+    assert again[0] == again[1] == {k: v for k, v in rows[-1].items()
+                                    if k in ("eval_episodes", "eval_SR", "eval_TR", "eval_CR")}
+
+
 def test_bad_arguments_and_foreign_states_give_clear_errors(tmp_path) -> None:
     for bad, match in ((dict(suite="nope"), "suite"), (dict(group=1), "group"), (dict(noise_std=0.0), "noise_std"),
-                       (dict(clip=1.5), "clip"), (dict(policy="classical"), "no flow proposer")):
+                       (dict(clip=1.5), "clip"), (dict(policy="classical"), "no flow proposer"),
+                       (dict(eval_split="dev"), "eval_split must be one of"), (dict(eval_episodes=0), "eval_episodes"),
+                       (dict(eval_every=-1), "eval_every")):
         with pytest.raises(ValueError, match=match):
             train(tiny(tmp_path, "bad", **bad))
+    from comatrack.learning import grpo
+    from comatrack.sim.episodes import SPLITS, SUITES
+
+    assert (grpo.SUITES, grpo.SPLITS) == (SUITES, SPLITS)  # checked here without importing sim
     train(tiny(tmp_path, "run", iterations=1))
     with pytest.raises(ValueError, match="other arguments"):
         train(tiny(tmp_path, "run", iterations=1, noise_std=0.2, resume=True))

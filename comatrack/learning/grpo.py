@@ -34,6 +34,14 @@ Every iteration writes, atomically: ``OUT`` (a proposer checkpoint: ``--set prop
 ``OUT.state.pt`` (weights, optimiser, iteration, arguments, log) and ``OUT.csv`` (one row per
 iteration). ``--resume`` continues from the state and ends with the weights of an uninterrupted run: every
 random draw is seeded from ``seed`` and the iteration. Runs on the CPU.
+
+**Learning curve.** The rollouts' returns are no curve: every iteration starts from other episodes. With
+``eval_every`` N, the deployed pipeline (no exploration noise; in duel-competitive against the same
+weights) is scored on the same held-out episodes (the first ``eval_episodes`` of ``eval_split`` for each
+trained suite, capped at ``max_steps`` like the rollouts) before the first iteration and after every Nth:
+``eval_SR``, ``eval_TR``, ``eval_CR`` (percent, pooled over the suites, as ``comatrack bench`` computes
+them) in the log, the initial weights' in a row of iteration 0. Scoring draws nothing from the training
+run's random streams, so it never changes the weights.
 """
 
 from __future__ import annotations
@@ -57,11 +65,12 @@ from comatrack.policy import TrackingPolicy
 
 STATE_FORMAT = "comatrack.flow_grpo_state/1"
 SUITES = ("stt", "dt", "at", "duel-static", "duel-random", "duel-competitive")
+SPLITS = ("train", "val", "test")
 RESUME_KEYS = ("init", "suite", "split", "policy", "episodes", "group", "segment", "segment_discount",
                "max_steps", "noise_std", "clip", "kl", "lr", "epochs", "batch", "grad_clip", "seed")
 """Arguments a resumed run must share with the run it continues."""
 LOG_FIELDS = ("iteration", "rollouts", "samples", "mean_return", "success_rate", "mean_steps", "loss", "kl",
-              "clip_fraction", "seconds")
+              "clip_fraction", "seconds", "eval_episodes", "eval_SR", "eval_TR", "eval_CR", "eval_seconds")
 
 
 @dataclass
@@ -110,6 +119,13 @@ class GRPOArgs:
     """continue from OUT.state.pt"""
     stop_after: int = 0
     """end this run after this many iterations (continue later with --resume); 0: to the end"""
+    eval_every: int = 0
+    """score the deployed proposer on held-out episodes before the first and after every this many
+    iterations (0: never)"""
+    eval_episodes: int = 10
+    """held-out episodes per trained suite in each evaluation (the first ones of ``eval_split``)"""
+    eval_split: str = "val"
+    """split of the held-out episodes"""
     threads: int = 1
     """torch CPU threads"""
     quiet: bool = False
@@ -127,10 +143,13 @@ class GRPOArgs:
             raise ValueError(f"group={self.group} must be at least 2 (advantages are relative to the group)")
         checks = {"segment_discount": 0.0 <= self.segment_discount <= 1.0, "max_steps": self.max_steps >= 0,
                   "noise_std": self.noise_std > 0, "clip": 0.0 < self.clip < 1.0, "kl": self.kl >= 0,
-                  "lr": self.lr > 0, "grad_clip": self.grad_clip > 0, "stop_after": self.stop_after >= 0}
+                  "lr": self.lr > 0, "grad_clip": self.grad_clip > 0, "stop_after": self.stop_after >= 0,
+                  "eval_every": self.eval_every >= 0, "eval_episodes": self.eval_episodes >= 1}
         for name, ok in checks.items():
             if not ok:
                 raise ValueError(f"{name}={getattr(self, name)!r} is out of range")
+        if self.eval_split not in SPLITS:
+            raise ValueError(f"eval_split must be one of {', '.join(SPLITS)}, got {self.eval_split!r}")
         return suites
 
 
@@ -279,6 +298,42 @@ class _Envs:
             env.close()
 
 
+class HeldOutEvaluation:
+    """The deployed pipeline, sharing ``model``'s weights (the opponent's too, in duel-competitive), on the
+    first ``args.eval_episodes`` episodes of ``args.eval_split`` of each suite in ``suites``."""
+
+    def __init__(self, args: GRPOArgs, suites: Sequence[str], model: torch.nn.Module) -> None:
+        from comatrack.sim import TrackEnv
+
+        self.episodes = int(args.eval_episodes)
+        self.policy = _policy(args)
+        self.policy.proposer.model = model
+        opponent = None
+        if "duel-competitive" in suites:
+            opponent = _policy(args)
+            opponent.proposer.model = model
+        segmentation = self.policy.config.detector is not None and self.policy.config.detector.name == "oracle"
+        self.envs = [TrackEnv(suite=suite, split=args.eval_split, sensors="all", observe_segmentation=segmentation,
+                              max_steps=args.max_steps or None,
+                              opponent_policy=opponent if suite == "duel-competitive" else None)
+                     for suite in suites]
+
+    def __call__(self) -> dict[str, str]:
+        """The log fields of one evaluation: episodes, SR / TR / CR (percent) and seconds."""
+        from comatrack.sim.bench import run_episode
+        from comatrack.sim.metrics import outcome_from_dict, summarize
+
+        began = time.perf_counter()
+        records = [run_episode(env, self.policy, index) for env in self.envs for index in range(self.episodes)]
+        summary = summarize([outcome_from_dict(r) for r in records], [int(r["reference_length"]) for r in records])
+        return {"eval_episodes": len(records), "eval_SR": f"{summary['SR']:.2f}", "eval_TR": f"{summary['TR']:.2f}",
+                "eval_CR": f"{summary['CR']:.2f}", "eval_seconds": f"{time.perf_counter() - began:.1f}"}
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
 def train(args: GRPOArgs) -> dict[str, Any]:
     """Run (or resume) GRPO; returns ``{"iteration", "rows" (the log), "out", "model"}``."""
     suites = args.validate()
@@ -316,7 +371,11 @@ def train(args: GRPOArgs) -> dict[str, Any]:
 
         progress = tqdm(total=(end - start) * args.episodes * args.group, desc="grpo rollouts", unit="ep")
     envs = _Envs(args.split, policy, opponent)
+    evaluation = HeldOutEvaluation(args, suites, model) if args.eval_every else None
     try:
+        if evaluation is not None and start == 0:  # the initial weights: the curve's first point
+            model.eval()
+            rows.append({"iteration": 0, "rollouts": 0, "samples": 0, **evaluation()})
         for iteration in range(start, end):
             began = time.perf_counter()
             model.eval()
@@ -333,8 +392,11 @@ def train(args: GRPOArgs) -> dict[str, Any]:
                          "mean_steps": f"{np.mean([len(r.rewards) for r in done]):.1f}", "loss": f"{stats['loss']:.6f}",
                          "kl": f"{stats['kl']:.6f}", "clip_fraction": f"{stats['clip_fraction']:.4f}",
                          "seconds": f"{time.perf_counter() - began:.1f}"})
+            if evaluation is not None and (iteration + 1) % args.eval_every == 0:
+                rows[-1].update(evaluation())
             if progress is not None:
-                progress.set_postfix(iteration=iteration + 1, mean_return=rows[-1]["mean_return"])
+                progress.set_postfix(iteration=iteration + 1, mean_return=rows[-1]["mean_return"],
+                                     **({"eval_SR": rows[-1]["eval_SR"]} if "eval_SR" in rows[-1] else {}))
             runs.save_proposer(model, out, flow.condition, {"grpo_iteration": iteration + 1, "args": run_args})
             runs.save_state({"format": STATE_FORMAT, "iteration": iteration + 1, "args": run_args,
                              "model": model.state_dict(), "optimizer": optimiser.state_dict(), "log": rows},
@@ -342,6 +404,8 @@ def train(args: GRPOArgs) -> dict[str, Any]:
             runs.write_log(log_path(out), rows, LOG_FIELDS)
     finally:
         envs.close()
+        if evaluation is not None:
+            evaluation.close()
         if progress is not None:
             progress.close()
     model.eval()
@@ -423,6 +487,8 @@ _FLAG_HELP = {
     "iteration's samples", "batch": "sampled steps per optimiser step", "grad_clip": "gradient-norm clip",
     "seed": "seed of start states, noise and batch order", "resume": "continue from OUT.state.pt",
     "stop_after": "end this run after N iterations (continue with --resume); 0: to the end",
+    "eval_every": "score the deployed proposer on held-out episodes first and every N iterations (0: never)",
+    "eval_episodes": "held-out episodes per suite in each evaluation", "eval_split": "split of the held-out episodes",
     "threads": "torch CPU threads", "quiet": "no progress bar"}
 
 
@@ -437,8 +503,12 @@ def run(namespace: argparse.Namespace) -> int:
     last = result["rows"][-1] if result["rows"] else {}
     print(f"trained {result['iteration']} iteration(s); last: mean return {last.get('mean_return', 'n/a')}, "
           f"rollout success {last.get('success_rate', 'n/a')}, KL {last.get('kl', 'n/a')}; wrote {result['out']}")
+    scored = [row for row in result["rows"] if "eval_SR" in row]
+    if scored:
+        print("held-out SR / TR / CR by iteration: " + ", ".join(
+            f"{row['iteration']}: {row['eval_SR']} / {row['eval_TR']} / {row['eval_CR']}" for row in scored))
     return 0
 
 
-__all__ = ["GRPOArgs", "ExploringFlowProposer", "Rollout", "segment_advantages", "grpo_loss", "rollout", "train",
+__all__ = ["GRPOArgs", "ExploringFlowProposer", "HeldOutEvaluation", "Rollout", "segment_advantages", "grpo_loss", "rollout", "train",
            "load_state", "state_path", "log_path", "add_arguments", "run"]
