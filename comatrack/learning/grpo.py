@@ -35,9 +35,10 @@ Every iteration writes, atomically: ``OUT`` (a proposer checkpoint: ``--set prop
 iteration). ``--resume`` continues from the state and ends with the weights of an uninterrupted run: every
 random draw is seeded from ``seed`` and the iteration. Runs on the CPU.
 
-**Learning curve.** The rollouts' returns are no curve: every iteration starts from other episodes. With
-``eval_every`` N, the deployed pipeline (no exploration noise; in duel-competitive against the same
-weights) is scored on the same held-out episodes (the first ``eval_episodes`` of ``eval_split`` for each
+**Learning curve.** The rollouts' returns are no curve: every iteration starts from other episodes (and
+their ``success_rate`` counts only rollouts that reached their episode's end, not those ``max_steps``
+cut). With ``eval_every`` N, the deployed pipeline (no exploration noise; in duel-competitive against the
+same weights) is scored on the same held-out episodes (the first ``eval_episodes`` of ``eval_split`` for each
 trained suite, capped at ``max_steps`` like the rollouts) before the first iteration and after every Nth:
 ``eval_SR``, ``eval_TR``, ``eval_CR`` (percent, pooled over the suites, as ``comatrack bench`` computes
 them) in the log, the initial weights' in a row of iteration 0. Scoring draws nothing from the training
@@ -510,5 +511,5 @@ def run(namespace: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["GRPOArgs", "ExploringFlowProposer", "HeldOutEvaluation", "Rollout", "segment_advantages", "grpo_loss", "rollout", "train",
-           "load_state", "state_path", "log_path", "add_arguments", "run"]
+__all__ = ["GRPOArgs", "ExploringFlowProposer", "HeldOutEvaluation", "Rollout", "segment_advantages", "grpo_loss",
+           "rollout", "train", "load_state", "state_path", "log_path", "add_arguments", "run"]
