@@ -278,12 +278,17 @@ def rollout(env: Any, episode: Any, policy: TrackingPolicy, explorer: ExploringF
                    bool(info.get("outcome", {}).get("success", False)))
 
 
+def _needs_segmentation(policy: TrackingPolicy) -> bool:
+    """Whether the pipeline's detector reads the segmentation mask (the ``oracle`` one)."""
+    return policy.config.detector is not None and policy.config.detector.name == "oracle"
+
+
 class _Envs:
     """One environment per suite, built on first use (the competitive one with the opponent pipeline)."""
 
     def __init__(self, split: str, policy: TrackingPolicy, opponent: TrackingPolicy | None) -> None:
         self.split, self.opponent, self.envs = split, opponent, {}
-        self.segmentation = policy.config.detector is not None and policy.config.detector.name == "oracle"
+        self.segmentation = _needs_segmentation(policy)
 
     def __call__(self, suite: str, episode: Any) -> Any:
         from comatrack.sim import TrackEnv
@@ -313,7 +318,7 @@ class HeldOutEvaluation:
         if "duel-competitive" in suites:
             opponent = _policy(args)
             opponent.proposer.model = model
-        segmentation = self.policy.config.detector is not None and self.policy.config.detector.name == "oracle"
+        segmentation = _needs_segmentation(self.policy)
         self.envs = [TrackEnv(suite=suite, split=args.eval_split, sensors="all", observe_segmentation=segmentation,
                               max_steps=args.max_steps or None,
                               opponent_policy=opponent if suite == "duel-competitive" else None)
