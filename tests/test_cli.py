@@ -231,3 +231,19 @@ def test_compare_pairs_episodes_by_content_and_tests_the_discordant_ones(tmp_pat
     assert ": 4 (0, 1, 2, 3)" in out and ": 1 (8)" in out and "p = 0.375" in out  # the cut line skipped
     assert main(["compare", str(tmp_path / "a"), str(tmp_path / "missing")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_evaluate_pools_the_episodes_of_several_envs(episodes_file):
+    from comatrack.sim import TrackEnv
+    from comatrack.sim.bench import evaluate
+
+    envs = [TrackEnv(suite="stt", split="val", episodes=episodes_file, sensors="none", max_steps=8) for _ in range(2)]
+    try:
+        policy = lambda obs, info: np.zeros(3)  # noqa: E731  (stands still: a bench Policy of obs, info)
+        one = evaluate(envs[0], policy, 2)
+        both = evaluate(envs, policy, 2)
+    finally:
+        for env in envs:
+            env.close()
+    assert one["episodes"] == 2 and both["episodes"] == 4
+    assert both["SR"] == one["SR"] and both["TR"] == pytest.approx(one["TR"])  # the same episodes twice

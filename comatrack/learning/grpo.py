@@ -326,14 +326,13 @@ class HeldOutEvaluation:
 
     def __call__(self) -> dict[str, str]:
         """The log fields of one evaluation: episodes, SR / TR / CR (percent) and seconds."""
-        from comatrack.sim.bench import run_episode
-        from comatrack.sim.metrics import outcome_from_dict, summarize
+        from comatrack.sim.bench import evaluate
 
         began = time.perf_counter()
-        records = [run_episode(env, self.policy, index) for env in self.envs for index in range(self.episodes)]
-        summary = summarize([outcome_from_dict(r) for r in records], [int(r["reference_length"]) for r in records])
-        return {"eval_episodes": len(records), "eval_SR": f"{summary['SR']:.2f}", "eval_TR": f"{summary['TR']:.2f}",
-                "eval_CR": f"{summary['CR']:.2f}", "eval_seconds": f"{time.perf_counter() - began:.1f}"}
+        summary = evaluate(self.envs, self.policy, self.episodes)  # on one torch thread, as bench workers run
+        return {"eval_episodes": summary["episodes"], "eval_SR": f"{summary['SR']:.2f}",
+                "eval_TR": f"{summary['TR']:.2f}", "eval_CR": f"{summary['CR']:.2f}",
+                "eval_seconds": f"{time.perf_counter() - began:.1f}"}
 
     def close(self) -> None:
         for env in self.envs:

@@ -192,11 +192,13 @@ def run_episode(env: TrackEnv, policy: Policy, index: int) -> dict[str, Any]:
             "reference_length": info["reference_length"], "wall_time_s": round(time.perf_counter() - start, 3)}
 
 
-def evaluate(env: TrackEnv, policy: Policy, episodes: int, seed: int = 0) -> dict[str, Any]:
-    """Run the first ``episodes`` episodes of ``env`` with ``policy`` in this process; returns the
-    :func:`~comatrack.sim.metrics.summarize` metrics (SR/TR/CR with 95 % intervals)."""
+def evaluate(env: TrackEnv | Sequence[TrackEnv], policy: Policy, episodes: int, seed: int = 0) -> dict[str, Any]:
+    """Run the first ``episodes`` episodes of ``env`` (of each env, pooled, when given several) with
+    ``policy`` in this process; returns the :func:`~comatrack.sim.metrics.summarize` metrics (SR/TR/CR
+    with 95 % intervals)."""
+    envs = [env] if isinstance(env, TrackEnv) else list(env)
     with one_torch_thread():
-        records = [run_episode(env, policy, index) for index in range(episodes)]
+        records = [run_episode(e, policy, index) for e in envs for index in range(episodes)]
     return summarize([outcome_from_dict(r) for r in records], [int(r["reference_length"]) for r in records],
                      seed=seed)
 
