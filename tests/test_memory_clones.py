@@ -2,7 +2,8 @@
 ground truth: a thrown floor point taken by a long-coasting track, a coasting target taken by a clone that
 appears at the edge of its broad gate, re-acquisition onto someone tracked all along, a lock held on a stale
 track after the target came back as a new one, an assignment forced to pair every track, one outlier dragging
-a track, a held pair of clones freezing the target, and a slow clone standing in for a fast target. Where the
+a track, a held pair of clones freezing the target, a held track losing its place in the matching cascade,
+and a slow clone standing in for a fast target. Where the
 fix has a switch, the test also runs the memory with it turned off, so it shows the failure it guards
 against."""
 
@@ -19,6 +20,7 @@ from comatrack.memory.association import INFEASIBLE, assign
 from comatrack.memory.evaluation import (Episode, evaluate, load_episodes, relabel, run_memory, save_episodes)
 from comatrack.memory.synthetic import Noise, Walker, appearance, line, render, static_robot
 from comatrack.memory.track import MotionModel, Track
+from comatrack.memory.tracker import Measurements, MultiObjectTracker
 
 SEEDS = (0, 1, 2, 3, 4)
 QUIET = Noise(position_std=0.05)
@@ -248,6 +250,34 @@ def test_a_held_pair_of_clones_does_not_freeze_the_target_next_to_them(seed: int
     episode = held_pair_episode(seed)
     outputs = run_memory(KalmanMemory(), episode, selection="first_in_view")
     assert lock_matched_ids(episode, outputs) == [0] * len(episode)
+
+
+def _points(points: list[tuple[float, float]]) -> Measurements:
+    """Look-alike detections (no appearance) at odometry-frame floor points, as the tracker takes them."""
+    z = np.asarray(points, dtype=float).reshape(-1, 2)
+    n = len(z)
+    dets = [Detection(view="front", box=np.array([0.0, 0.0, 1.0, 1.0]), score=1.0, label="person", floor_xy=p)
+            for p in z]
+    return Measurements(z, np.tile(np.eye(2) * 0.15 ** 2, (n, 1, 1)), None, np.zeros(n, dtype=bool), np.zeros(n),
+                        z.copy(), dets)
+
+
+def test_a_track_held_at_a_crossing_keeps_the_cascade_priority_of_one_seen_a_step_ago() -> None:
+    """Clone a stands at (2, 0); clone b walks toward it and a's track has been held (detected but
+    contested) for three steps, so its steps unseen have grown to four. The next detection lies nearer
+    a's prediction than b's. By steps unseen alone b (seen a step ago) would be matched first and commit
+    it (AT val episode 15: the target's detection went to a neighbour's track this way); held, a contests
+    it, and the two stay held instead."""
+    tracker = MultiObjectTracker(KalmanMemoryConfig(), "person")
+    for step in range(5):
+        tracker.step(_points([(2.0, 0.0), (2.0, 0.9)]), step)
+    a, b = tracker.tracks
+    for step, y in zip(range(5, 8), (0.78, 0.67, 0.55)):
+        a.ambiguous_steps = step - 4  # as the tracker leaves a track it holds
+        tracker.step(_points([(2.0, y)]), step)
+    a.ambiguous_steps = 3
+    tracker.step(_points([(2.0, 0.15)]), 8)
+    assert b.time_since_update == 1 and a.ambiguous_steps and b.ambiguous_steps
 
 
 # -- assignment: a track may stay unmatched ------------------------------------------------------------------

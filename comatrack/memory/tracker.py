@@ -204,9 +204,11 @@ class MultiObjectTracker:
     def _cascade(self, confirmed: list[int], evidence: np.ndarray, free: np.ndarray,
                  meas: Measurements, d2: np.ndarray, app: np.ndarray | None) -> list[tuple[int, int]]:
         """Match confirmed tracks in order of steps unseen (DeepSORT's matching cascade), so a long-coasting
-        track's broad prediction cannot take a detection from a track seen a moment ago. Before any track
-        unseen for longer than ``rescue_max_unseen`` steps is matched, such recently seen tracks left
-        unmatched may take a free detection within ``rescue_distance`` of their prediction (a floor point
+        track's broad prediction cannot take a detection from a track seen a moment ago. A track held at a
+        crossing (see :meth:`_ambiguous`) counts as seen a step ago, here and in the rescue: it was detected,
+        only contested, and must not lose that detection to a neighbour because its steps unseen grew.
+        Before any track unseen for longer than ``rescue_max_unseen`` steps is matched, such recently seen
+        tracks left unmatched may take a free detection within ``rescue_distance`` of their prediction (a floor point
         thrown off by occlusion or the image edge belongs to the person just seen there, not to a track
         that has been coasting for seconds), unless another unmatched confirmed track, unseen for at most
         ``ambiguity_max_unseen`` steps, has that detection inside its gate and nearer its own prediction (then
@@ -218,7 +220,7 @@ class MultiObjectTracker:
         if not cfg.cascade:
             return self._match(confirmed, evidence, free, self._gain_evidence)
         matches: list[tuple[int, int]] = []
-        unseen = {i: self.tracks[i].time_since_update for i in confirmed}
+        unseen = {i: 1 if self.tracks[i].ambiguous_steps else self.tracks[i].time_since_update for i in confirmed}
         rescued = cfg.rescue_distance <= 0
         for level in sorted(set(unseen.values())):
             if not rescued and level > cfg.rescue_max_unseen:
