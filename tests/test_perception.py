@@ -15,6 +15,7 @@ from comatrack.perception import (ClassicalDetector, HSVEmbedder, KeywordGrounde
                                   parse_instruction)
 from comatrack.perception.classical import _ViewCues, cluster_scan
 from comatrack.perception.common import box_iou, clean_lidar
+from comatrack.perception.oracle import mask_boxes
 from comatrack.perception.projection import LidarRefiner, cylinder_box
 from comatrack.perception.synthetic import (SyntheticPerson, SyntheticRobot, SyntheticScene, make_cameras,
                                             random_scene, render)
@@ -201,6 +202,25 @@ def test_detector_finds_person_in_front_and_nothing_in_empty_room(factory) -> No
 def _truth_box(obs, view: str, seg_id: int) -> np.ndarray:
     rows, cols = np.nonzero(obs.segmentation[view] == seg_id)
     return np.array([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1], dtype=float)
+
+
+def test_oracle_gives_no_floor_point_to_a_part_with_both_ends_hidden() -> None:
+    """A person whose top and bottom are both hidden behind other bodies in a view (a sliver between two
+    people's outlines) cannot be ranged from that view: its box's size says nothing about its distance."""
+    obs = render(_scene(SyntheticPerson(3.0, 0.0, "red", "blue")))
+    seg = obs.segmentation["front"].copy()
+    (_, box, _), = mask_boxes(seg)
+    x0, y0, x1, y1 = (int(v) for v in box)
+    seg[y0 - 1, x0:x1] = seg[y1, x0:x1] = 1001  # another person just above and just below it
+    obs = dataclasses.replace(obs, segmentation={**obs.segmentation, "front": seg})
+    hidden, = [d for d in OracleDetector().detect(obs) if d.extra["seg_id"] == 1000]
+    assert hidden.floor_xy is None
+    ranged, = [d for d in OracleDetector(skip_unranged=False).detect(obs) if d.extra["seg_id"] == 1000]
+    assert np.linalg.norm(ranged.floor_xy - [3.0, 0.0]) < 0.3
+    seg[y0 - 1, x0:x1] = 0  # the top shows again: ranged from the top of the box
+    obs = dataclasses.replace(obs, segmentation={**obs.segmentation, "front": seg})
+    top, = [d for d in OracleDetector().detect(obs) if d.extra["seg_id"] == 1000]
+    assert top.floor_xy is not None
 
 
 @pytest.mark.parametrize("factory", DETECTORS)

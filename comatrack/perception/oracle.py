@@ -58,12 +58,16 @@ class OracleDetectorConfig:
     (px): box-edge noise for the floor covariance; ``robots``: report robots; ``robot_height`` (m): used
     to place a robot whose bottom is not visible; ``fuse_distance`` (m): a view's part of a body joins the
     floor point of its largest part only within this distance (a farther part was put on the wrong
-    surface, e.g. a sliver at an image edge whose lidar rays pass beside the body)."""
+    surface, e.g. a sliver at an image edge whose lidar rays pass beside the body); ``skip_unranged``: a view
+    in which neither end of a body shows (its top hidden behind another body, its bottom hidden too or cut
+    by the image's bottom edge) gives that part no floor point: the box's size then says nothing about the
+    range, and the lidar rays through such a sliver beside the body in front mostly strike the wall behind."""
 
     min_pixels: int = 4
     min_height: float = 0.0
     fuse: bool = True
     use_lidar: bool = True
+    skip_unranged: bool = True
     body_radius: float = 0.2
     robot_body_radius: float = 0.15
     robot_cluster_gap: float = 0.2
@@ -114,8 +118,12 @@ class OracleDetector:
                 if box[3] - box[1] < self.config.min_height:
                     continue
                 height = NOMINAL_HEIGHT if label == "person" else self.config.robot_height
-                xy, cov, refined = locate(camera, box, lidar, self._refiners[label], self.config.pixel_sigma, height,
-                                          bottom_visible=not _bottom_occluded(seg, box, seg_id))
+                bottom_occluded = _bottom_occluded(seg, box, seg_id)
+                if self.config.skip_unranged and _unranged(seg, box, seg_id, bottom_occluded):
+                    xy, cov, refined = None, None, False
+                else:
+                    xy, cov, refined = locate(camera, box, lidar, self._refiners[label], self.config.pixel_sigma,
+                                              height, bottom_visible=not bottom_occluded)
                 detections.append(Detection(view=view, box=box, score=1.0, label=label, floor_xy=xy, floor_cov=cov,
                                             extra={"seg_id": seg_id, "pixels": pixels, "lidar": refined}))
         if not self.config.fuse:
@@ -128,8 +136,20 @@ def _bottom_occluded(seg: np.ndarray, box: np.ndarray, seg_id: int) -> bool:
     x0, _, x1, y1 = (int(v) for v in box)
     if y1 >= seg.shape[0]:
         return False
-    below = seg[y1, x0:x1]
-    return bool(np.mean((below >= SEG_PERSON_BASE) & (below != seg_id)) > 0.3)
+    return _other_body(seg[y1, x0:x1], seg_id)
+
+
+def _unranged(seg: np.ndarray, box: np.ndarray, seg_id: int, bottom_occluded: bool) -> bool:
+    """True when neither end of the body shows in the view: its top is hidden behind another body (the row
+    above the box holds one) and its bottom is hidden too or cut by the image's bottom edge."""
+    x0, y0, x1, y1 = (int(v) for v in box)
+    top_hidden = y0 >= 1 and _other_body(seg[y0 - 1, x0:x1], seg_id)
+    return top_hidden and (bottom_occluded or y1 >= seg.shape[0] - 1)
+
+
+def _other_body(row: np.ndarray, seg_id: int) -> bool:
+    """Whether most of a row of segmentation ids (over 30 %) is another person or robot."""
+    return bool(np.mean((row >= SEG_PERSON_BASE) & (row != seg_id)) > 0.3)
 
 
 def _fuse_by_id(detections: list[Detection], distance: float) -> list[Detection]:
