@@ -3,9 +3,8 @@ ground truth: a thrown floor point taken by a long-coasting track, a coasting ta
 appears at the edge of its broad gate, re-acquisition onto someone tracked all along, a lock held on a stale
 track after the target came back as a new one, an assignment forced to pair every track, one outlier dragging
 a track, a held pair of clones freezing the target, a held track losing its place in the matching cascade,
-and a slow clone standing in for a fast target. Where the
-fix has a switch, the test also runs the memory with it turned off, so it shows the failure it guards
-against."""
+and a slow clone standing in for a fast target. Where the fix has a switch, the test also runs the memory
+with it turned off, so it shows the failure it guards against."""
 
 from __future__ import annotations
 

@@ -208,9 +208,9 @@ class MultiObjectTracker:
         crossing (see :meth:`_ambiguous`) counts as seen a step ago, here and in the rescue: it was detected,
         only contested, and must not lose that detection to a neighbour because its steps unseen grew.
         Before any track unseen for longer than ``rescue_max_unseen`` steps is matched, such recently seen
-        tracks left unmatched may take a free detection within ``rescue_distance`` of their prediction (a floor point
-        thrown off by occlusion or the image edge belongs to the person just seen there, not to a track
-        that has been coasting for seconds), unless another unmatched confirmed track, unseen for at most
+        tracks left unmatched may take a free detection within ``rescue_distance`` of their prediction (a
+        floor point thrown off by occlusion or the image edge belongs to the person just seen there, not to
+        a track that has been coasting for seconds), unless another unmatched confirmed track, unseen for at most
         ``ambiguity_max_unseen`` steps, has that detection inside its gate and nearer its own prediction (then
         it is that track's: the person it follows, seen again after a step or two hidden, not the rescued
         track's, which that person now hides), or its appearance distance ``app`` (T, N; ``None`` when
