@@ -94,6 +94,32 @@ def test_expert_follows_an_stt_episode(stt_episode):
     env.close()
 
 
+def _expert_actions(env, expert, steps=150):
+    actions = []
+    for _ in range(steps):
+        action = expert(None, None)
+        actions.append(action)
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            break
+    return np.array(actions)
+
+
+def test_an_expert_never_reset_follows_the_next_episode_as_a_fresh_one(stt_episode, dt_episode):
+    env = TrackEnv(suite="dt", split="val", episodes=[stt_episode, dt_episode], sensors="none")
+    env.reset(options={"episode_index": 0})
+    kept = env.expert()  # wrapped in a lambda by a user, so nobody calls its reset
+    _expert_actions(env, kept)
+    fresh_runs = []
+    for expert in (kept, None):
+        env.reset(options={"episode_index": 1})
+        fresh_runs.append(_expert_actions(env, expert or env.expert()))
+    np.testing.assert_array_equal(fresh_runs[0], fresh_runs[1])
+    env.reset(options={"episode_index": 1})  # the same episode restarted
+    np.testing.assert_array_equal(_expert_actions(env, kept), fresh_runs[1])
+    env.close()
+
+
 def test_gt_servo_runs_and_needs_segmentation(stt_episode):
     env = TrackEnv(suite="stt", split="val", episodes=[stt_episode], image_size=(64, 48), max_steps=20)
     obs, info = env.reset(seed=0)

@@ -250,5 +250,5 @@ class TrackEnv(gym.Env):
         return info
 
     def expert(self, robot: str = TRACKER, config: ExpertConfig | None = None) -> Expert:
-        """A privileged expert bound to this env's simulation (reset it at each episode start)."""
+        """A privileged expert bound to this env's simulation (it resets itself when a new episode starts)."""
         return Expert(self.sim, robot, config)

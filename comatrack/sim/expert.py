@@ -69,10 +69,20 @@ class Expert:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the cached path (call at each episode start)."""
+        """Forget the cached path and free-space grid. Optional: :meth:`act` also resets by itself when the
+        sim has loaded another episode (or restarted one) since its last call."""
         self._path: np.ndarray | None = None
         self._age = 0
         self._free_static: np.ndarray | None = None
+        self._episode = self.sim.episode
+        self._step = self.sim.step_count
+
+    def _follow_episode(self) -> None:
+        """Reset when the sim's episode changed or its step count went back (a new or restarted episode):
+        the cached grid belongs to the previous scene."""
+        if self.sim.episode is not self._episode or self.sim.step_count < self._step:
+            self.reset()
+        self._step = self.sim.step_count
 
     def __call__(self, observation=None, info=None) -> np.ndarray:
         """Policy interface ``(observation, info) -> action``; the expert reads the sim directly."""
@@ -147,6 +157,7 @@ class Expert:
 
     # -- acting ---------------------------------------------------------------------------------
     def act(self) -> ExpertAction:
+        self._follow_episode()
         sim, cfg = self.sim, self.config
         robot = sim.robots[self.robot]
         pose = robot.pose
