@@ -62,6 +62,21 @@ def test_collect_is_deterministic_and_dagger_drives(dataset, tmp_path):
         assert data["policy_drove"].all()
 
 
+def test_collect_labels_with_the_expert_at_the_asked_distance(dataset, tmp_path):
+    out, manifest = dataset
+    assert manifest["expert"]["follow_distance"] == 2.25 and not manifest["expert"]["view_goals"]
+    close = collect(CollectArgs(out=str(tmp_path / "close"), suite="stt", split="train", episodes=1, max_steps=12,
+                                expert_follow_distance=1.4, quiet=True))
+    assert close["expert"]["follow_distance"] == 1.4
+    far_conditions, far, _ = load_dataset(out)
+    near_conditions, near, _ = load_dataset(tmp_path / "close")
+    assert np.array_equal(far_conditions[0], near_conditions[0])  # the same first step ...
+    assert near[0, -1, 0] > far[0, -1, 0] + 0.1  # ... labelled with a goal nearer the target ahead
+    with pytest.raises(ValueError, match="follow_distance"):
+        collect(CollectArgs(out=str(tmp_path / "bad"), suite="stt", episodes=1, max_steps=2,
+                            expert_follow_distance=0.5, quiet=True))
+
+
 def test_load_dataset_rejects_a_shard_that_disagrees_with_the_manifest(dataset, tmp_path):
     out, manifest = dataset
     bad = tmp_path / "bad"

@@ -83,6 +83,8 @@ class CollectArgs:
     """probability per step that the DAgger policy drives"""
     expert_view_goals: bool = False
     """label with the expert's ``view_goals`` (see :class:`~comatrack.sim.expert.ExpertConfig`)"""
+    expert_follow_distance: float = 2.25
+    """metres behind the target the labelling expert stands (the benchmark's expert: 2.25)"""
     max_steps: int = 0
     """cap on steps per episode (0: the episode's own cap)"""
     shard_size: int = 4096
@@ -170,6 +172,7 @@ def collect(args: CollectArgs) -> dict[str, Any]:
         raise ValueError(f"episodes={args.episodes} must be at least 1")
     if not 0.0 <= args.beta <= 1.0:
         raise ValueError(f"beta={args.beta} must lie in [0, 1]")
+    labels = ExpertConfig(follow_distance=args.expert_follow_distance, view_goals=args.expert_view_goals)
     import torch
 
     torch.set_num_threads(max(1, int(args.threads)))
@@ -192,7 +195,7 @@ def collect(args: CollectArgs) -> dict[str, Any]:
             envs[suite] = TrackEnv(suite=suite, split=args.split, episodes=[episode], sensors="all")
         env = envs[suite]
         obs, _ = env.reset(options={"episode": episode})
-        expert = env.expert(config=ExpertConfig(view_goals=args.expert_view_goals))
+        expert = env.expert(config=labels)
         coin = np.random.default_rng([int(args.seed), 0xDA66, job])
         policy.reset(episode.instruction)
         cap = args.max_steps or episode.max_steps
@@ -232,6 +235,7 @@ def collect(args: CollectArgs) -> dict[str, Any]:
                 "suites": suites, "split": args.split, "episodes_per_suite": args.episodes, "seed": args.seed,
                 "perception": args.perception, "dagger_policy": args.dagger_policy or None,
                 "beta": args.beta if args.dagger_policy else 0.0, "max_steps": args.max_steps,
+                "expert": asdict(labels),
                 "condition": asdict(condition), "condition_dim": condition_dim(condition),
                 "horizon": N_WAYPOINTS, **counts}
     tmp = out / (MANIFEST + ".tmp")
@@ -286,6 +290,7 @@ _DOCS = {"out": "folder for the shards and the manifest", "suite": "suite(s), co
          "dagger_policy": "policy that drives with probability --beta (expert labels)",
          "beta": "DAgger probability per step", "max_steps": "cap on steps per episode (0: none)",
          "expert_view_goals": "label with the expert that keeps people out of its line of sight",
+         "expert_follow_distance": "metres behind the target the labelling expert stands",
          "shard_size": "samples per shard", "threads": "torch CPU threads", "quiet": "no progress bar"}
 
 
