@@ -9,7 +9,7 @@ import torch
 
 from comatrack.cli import main as cli_main
 from comatrack.contract import N_WAYPOINTS
-from comatrack.learning.collect import CollectArgs, collect, load_dataset
+from comatrack.learning.collect import CollectArgs, collect, label_experts, load_dataset
 from comatrack.learning.sft import SFTArgs, load_state, log_path, state_path, train
 from comatrack.planning.condition import ConditionConfig, condition_dim
 from comatrack.planning.flow_model import FlowModelConfig, FlowWaypointModel, load_checkpoint, save_checkpoint
@@ -77,6 +77,15 @@ def test_collect_labels_with_the_expert_at_the_asked_distance(dataset, tmp_path)
                             expert_follow_distance=0.5, quiet=True))
 
 
+def test_label_experts_groups_the_suites_of_each_labelling_expert():
+    near, far = {"follow_distance": 1.6}, {"follow_distance": 2.25}
+    manifests = [{"suites": ["stt"]}, {"expert": near, "suites": ["dt"]}, {"expert": far, "suites": ["duel-static"]},
+                 {"expert": near, "suites": ["at", "dt"]}]
+    assert label_experts(manifests) == [{"expert": None, "suites": ["stt"]},  # collected before manifests said
+                                        {"expert": near, "suites": ["dt", "at"]},
+                                        {"expert": far, "suites": ["duel-static"]}]
+
+
 def test_load_dataset_rejects_a_shard_that_disagrees_with_the_manifest(dataset, tmp_path):
     out, manifest = dataset
     bad = tmp_path / "bad"
@@ -106,6 +115,8 @@ def test_resumed_training_ends_with_the_same_weights(dataset, tmp_path):
     assert condition == ConditionConfig()
     for key, value in a.state_dict().items():
         assert torch.equal(value, b.state_dict()[key]), key
+    extra = torch.load(tmp_path / "split" / "flow.pt", weights_only=True)["extra"]
+    assert extra["experts"] == [{"expert": dataset[1]["expert"], "suites": ["stt"]}]  # who labelled the data
     rows = log_path(tmp_path / "split" / "flow.pt").read_text().splitlines()
     assert rows[0] == "epoch,steps,loss,lr,seconds" and [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"]
     # a fresh run (no --resume) with another seed starts over and differs

@@ -270,6 +270,21 @@ def load_dataset(folder: str | Path) -> tuple[np.ndarray, np.ndarray, dict[str, 
     return np.concatenate(conditions), np.concatenate(waypoints), manifest
 
 
+def label_experts(manifests: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Who labelled the collections of ``manifests``: one ``{"expert": config, "suites": [...]}`` per
+    distinct expert config, in order of first appearance; ``config`` is ``None`` for a folder collected
+    before manifests recorded it (labelled by the default expert, 2.25 m behind the target)."""
+    out: list[dict[str, Any]] = []
+    for manifest in manifests:
+        expert = manifest.get("expert")
+        entry = next((e for e in out if e["expert"] == expert), None)
+        if entry is None:
+            entry = {"expert": expert, "suites": []}
+            out.append(entry)
+        entry["suites"] += [s for s in manifest.get("suites", []) if s not in entry["suites"]]
+    return out
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="comatrack collect", description=__doc__.split("\n\n")[0])
     for f in fields(CollectArgs):

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from comatrack.learning import runs
-from comatrack.learning.collect import load_dataset
+from comatrack.learning.collect import label_experts, load_dataset
 from comatrack.learning.runs import log_path, state_path
 from comatrack.planning.condition import ConditionConfig
 from comatrack.planning.flow_matching import ConditionalFlowMatcher
@@ -111,6 +111,7 @@ def train(args: SFTArgs) -> dict[str, Any]:
     if len(conditions_layout) != 1:
         raise ValueError("the collection folders use different condition layouts")
     condition = ConditionConfig(**parts[0][2]["condition"])
+    experts = label_experts([m for _, _, m in parts])
     if not (np.all(np.isfinite(conditions)) and np.all(np.isfinite(waypoints))):
         raise ValueError("training data contains non-finite values")
     fingerprint = _fingerprint(conditions, waypoints)
@@ -178,7 +179,7 @@ def train(args: SFTArgs) -> dict[str, Any]:
             progress.set_postfix(epoch=epoch + 1, loss=f"{mean:.4f}")
         model.eval()
         runs.save_proposer(model, out, condition, {"epoch": epoch + 1, "samples": n, "data": fingerprint,
-                                                   "args": run_args})
+                                                   "args": run_args, "experts": experts})
         runs.save_state({"format": STATE_FORMAT, "epoch": epoch + 1, "args": run_args, "data": fingerprint,
                          "model": model.state_dict(), "optimizer": optimiser.state_dict(),
                          "schedule": schedule.state_dict(), "generator": generator.get_state(), "log": rows},
