@@ -151,9 +151,13 @@ def test_learned_preset_runs_with_the_shipped_checkpoint(stt_episode):
     policy = TrackingPolicy(preset("learned").with_overrides(["proposer.seek_sight=false"]))
     assert Path(policy.proposer.config.checkpoint).name == "flow_default.pt"
     assert Path(policy.proposer.config.checkpoint).stat().st_size < 3_000_000
+    from comatrack.sim.expert import ExpertConfig
+
     env = TrackEnv(suite="stt", split="val", episodes=[stt_episode], max_steps=12)
     obs, info = env.reset(seed=0)
-    expert = env.expert()
+    experts = torch.load(policy.proposer.config.checkpoint, weights_only=True)["extra"]["experts"]
+    labeller = next(e["expert"] for e in experts if "stt" in e["suites"])
+    expert = env.expert(config=ExpertConfig(**labeller))  # the expert that labelled its STT data
     policy.reset()
     errors = []
     for _ in range(12):
