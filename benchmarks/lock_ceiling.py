@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 import comatrack.pipelines  # noqa: F401  (registers the pipeline policies with the bench)
+from comatrack.geometry import world_to_body
 from comatrack.memory.frames import Frame
 from comatrack.policy import TrackingPolicy, preset
 from comatrack.sim.bench import BenchConfig, make_env, run_episode
@@ -33,21 +34,27 @@ TRUTH_MAX_UNSEEN = 40
 
 
 class TruthLock:
-    """Wraps a ``kalman`` memory's target selector so that the lock follows the true target."""
+    """Drives ``policy`` with its ``kalman`` memory's target selector wrapped so that the lock follows the
+    true target (a bench policy: ``reset()``, ``(observation, info) -> action``)."""
 
     def __init__(self, policy: TrackingPolicy, env: TrackEnv) -> None:
-        self.memory, self.env = policy.memory, env
+        self.policy, self.memory, self.env = policy, policy.memory, env
         self._select = self.memory.selector.step
         self.odometry = np.zeros(3)
         self.memory.selector.step = self.step
 
     def true_target(self) -> np.ndarray:
         """The true target (2,) in the memory's odometry frame (m)."""
-        pose = self.env.sim.robots["tracker"].pose
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        d = self.env.sim.target.position - pose[:2]
-        in_robot = np.array([[c * d[0] + s * d[1], -s * d[0] + c * d[1]]])
+        in_robot = world_to_body(self.env.sim.target.position[None], self.env.sim.robots["tracker"].pose)
         return Frame(self.odometry).points_to_odom(in_robot)[0]
+
+    def __call__(self, observation, info) -> np.ndarray:
+        """The policy's action, with this step's odometry noted for :meth:`true_target`."""
+        self.odometry = np.asarray(observation["odometry"], float)
+        return self.policy(observation, info)
+
+    def reset(self) -> None:
+        self.policy.reset()
 
     def step(self, tracks, rival_d2, informative):
         chosen = self._select(tracks, rival_d2, informative)
@@ -66,18 +73,8 @@ class TruthLock:
 def run_pipeline(args: argparse.Namespace) -> list[dict]:
     env = make_env(BenchConfig(suite=args.suite, split=args.split, policy=args.policy))
     policy = TrackingPolicy(preset(args.policy).with_overrides(args.set))
-    lock = TruthLock(policy, env) if args.truth_lock else None
-    records = []
-    for index in range(args.episodes):
-        obs, info = env.reset(options={"episode_index": index})
-        policy.reset()
-        while True:
-            if lock is not None:
-                lock.odometry = np.asarray(obs["odometry"], float)
-            obs, _, terminated, truncated, info = env.step(policy.act(obs))
-            if terminated or truncated:
-                break
-        records.append({**info["outcome"], "reference_length": info["reference_length"]})
+    driver = TruthLock(policy, env) if args.truth_lock else policy
+    records = [run_episode(env, driver, index) for index in range(args.episodes)]
     env.close()
     return records
 
