@@ -4,17 +4,21 @@ forced onto the track nearest the true target (privileged), or the expert at ano
     taskset -c 0 python benchmarks/lock_ceiling.py --policy oracle --suite at --episodes 40 [--truth-lock]
                                                   [--set proposer.follow_distance=1.6] [--split val]
     taskset -c 0 python benchmarks/lock_ceiling.py --expert-follow-distance 1.6 --suite at --episodes 40
+    taskset -c 0 python benchmarks/lock_ceiling.py --policy learned --suite at --episodes 40 --trace
 
 Runs the first ``--episodes`` episodes of the split in this process (one torch thread) and prints SR / TR
 / CR and how the failures ended. With ``--truth-lock``, after each memory update the lock moves to the live
 track (seen within the last 40 steps) nearest the true target when one lies within 0.6 m of it; otherwise
 the memory's own choice stands. Everything else (perception, proposer, safety filter) runs unchanged.
+With ``--trace`` the lock is only watched: each failed episode prints where its lock first left the
+true target (:func:`first_slip`) and how.
 """
 
 from __future__ import annotations
 
 import argparse
 from collections import Counter
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -31,16 +35,22 @@ TRUTH_REACH = 0.6
 """Largest distance (m) from the true target at which a track may take the lock."""
 TRUTH_MAX_UNSEEN = 40
 """Tracks unseen for longer than this (steps) never take the lock."""
+SLIP_ERROR = 1.0
+"""Distance (m) between the locked track and the true target above which the lock counts as off target."""
+SLIP_STEPS = 5
+"""Consecutive off-target steps that make a slip."""
 
 
 class TruthLock:
     """Drives ``policy`` with its ``kalman`` memory's target selector wrapped so that the lock follows the
-    true target (a bench policy: ``reset()``, ``(observation, info) -> action``)."""
+    true target (a bench policy: ``reset()``, ``(observation, info) -> action``). With ``force=False`` the
+    lock is left alone and only watched: ``trace`` holds one :class:`LockStep` per memory update."""
 
-    def __init__(self, policy: TrackingPolicy, env: TrackEnv) -> None:
-        self.policy, self.memory, self.env = policy, policy.memory, env
+    def __init__(self, policy: TrackingPolicy, env: TrackEnv, force: bool = True) -> None:
+        self.policy, self.memory, self.env, self.force = policy, policy.memory, env, force
         self._select = self.memory.selector.step
         self.odometry = np.zeros(3)
+        self.trace: list[LockStep] = []
         self.memory.selector.step = self.step
 
     def true_target(self) -> np.ndarray:
@@ -55,26 +65,77 @@ class TruthLock:
 
     def reset(self) -> None:
         self.policy.reset()
+        self.trace = []
 
     def step(self, tracks, rival_d2, informative):
         chosen = self._select(tracks, rival_d2, informative)
         live = [t for t in tracks if t.time_since_update <= TRUTH_MAX_UNSEEN]
-        if not live:
-            return chosen
         truth = self.true_target()
-        nearest = min(live, key=lambda t: float(np.linalg.norm(t.x[:2] - truth)))
-        if np.linalg.norm(nearest.x[:2] - truth) >= TRUTH_REACH:
+        nearest = min(live, key=lambda t: float(np.linalg.norm(t.x[:2] - truth))) if live else None
+        if nearest is not None and np.linalg.norm(nearest.x[:2] - truth) >= TRUTH_REACH:
+            nearest = None
+        self.trace.append(LockStep(
+            lock=None if chosen is None else chosen.id,
+            error=float("nan") if chosen is None else float(np.linalg.norm(chosen.x[:2] - truth)),
+            lock_unseen=None if chosen is None else int(chosen.time_since_update),
+            target_track=None if nearest is None else nearest.id,
+            target_unseen=None if nearest is None else int(nearest.time_since_update)))
+        if not self.force or nearest is None:
             return chosen
         selector = self.memory.selector
         selector.lock_id, selector.last_xy, selector.last_seen_step = nearest.id, nearest.x[:2].copy(), nearest.last_seen_step
         return nearest
 
 
+@dataclass(frozen=True)
+class LockStep:
+    """One memory update as :class:`TruthLock` saw it: the locked track's id, its distance to the true
+    target (m; NaN without a lock) and steps since it was last updated, and the track nearest the true
+    target within ``TRUTH_REACH`` (None: no such track, the target is not tracked) with its steps unseen."""
+
+    lock: int | None
+    error: float
+    lock_unseen: int | None
+    target_track: int | None
+    target_unseen: int | None
+
+
+def first_slip(trace: list[LockStep]) -> str | None:
+    """Where the lock first stayed ``SLIP_STEPS`` steps more than ``SLIP_ERROR`` from the true target, and
+    how it got there; ``None`` when it never did. Read at the slip's first step:
+
+    * ``coasting``: the locked track went unmatched and its prediction drifted off the target;
+    * ``took another detection``: the locked track was matched to someone else's detection;
+    * ``no lock``: the memory held no target;
+
+    each followed by where the true target's detections went: to another track, or nowhere (undetected)."""
+    off = [not (step.error <= SLIP_ERROR) for step in trace]
+    start = next((t for t in range(len(off) - SLIP_STEPS + 1) if all(off[t:t + SLIP_STEPS])), None)
+    if start is None:
+        return None
+    step = trace[start]
+    if step.lock is None:
+        how = "no lock"
+    elif step.lock_unseen:
+        how = f"coasting ({step.lock_unseen} steps unmatched)"
+    else:
+        how = "took another detection"
+    # TRUTH_REACH < SLIP_ERROR: the track near the target is never the lock here
+    target = "target not tracked" if step.target_track is None else \
+        f"target on track {step.target_track} ({step.target_unseen} steps unmatched)"
+    return f"step {start}: lock {step.lock} {how}, {step.error:.2f} m off; {target}"
+
+
 def run_pipeline(args: argparse.Namespace) -> list[dict]:
     env = make_env(BenchConfig(suite=args.suite, split=args.split, policy=args.policy))
     policy = TrackingPolicy(preset(args.policy).with_overrides(args.set))
-    driver = TruthLock(policy, env) if args.truth_lock else policy
-    records = [run_episode(env, driver, index) for index in range(args.episodes)]
+    watch = args.truth_lock or args.trace
+    driver = TruthLock(policy, env, force=args.truth_lock) if watch else policy
+    records = []
+    for index in range(args.episodes):
+        records.append(run_episode(env, driver, index))
+        if args.trace and not records[-1]["success"]:
+            print(f"episode {index} ({records[-1]['end_reason']}): {first_slip(driver.trace) or 'the lock stayed on target'}")
     env.close()
     return records
 
@@ -95,13 +156,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=40)
     parser.add_argument("--set", action="append", default=[], help="stage override, e.g. proposer=pursuit")
     parser.add_argument("--truth-lock", action="store_true", help="force the lock onto the true target's track")
+    parser.add_argument("--trace", action="store_true", help="print where each failed episode's lock left the target")
     parser.add_argument("--expert-follow-distance", type=float, default=None,
                         help="run the privileged expert at this distance (m) instead of a pipeline")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes must be at least 1, got {args.episodes}")
-    torch.set_num_threads(1)
     expert = args.expert_follow_distance is not None
+    if expert and (args.trace or args.truth_lock):
+        parser.error("--trace and --truth-lock watch a pipeline's memory; the expert has none")
+    torch.set_num_threads(1)
     records = run_expert(args) if expert else run_pipeline(args)
     following = sum(r["following_steps"] for r in records)
     steps = sum(max(r["steps"], r["reference_length"]) for r in records)
