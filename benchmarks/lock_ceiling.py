@@ -79,7 +79,8 @@ class TruthLock:
             error=float("nan") if chosen is None else float(np.linalg.norm(chosen.x[:2] - truth)),
             lock_unseen=None if chosen is None else int(chosen.time_since_update),
             target_track=None if nearest is None else nearest.id,
-            target_unseen=None if nearest is None else int(nearest.time_since_update)))
+            target_unseen=None if nearest is None else int(nearest.time_since_update),
+            target_age=None if nearest is None else int(nearest.age)))
         if not self.force or nearest is None:
             return chosen
         selector = self.memory.selector
@@ -91,13 +92,15 @@ class TruthLock:
 class LockStep:
     """One memory update as :class:`TruthLock` saw it: the locked track's id, its distance to the true
     target (m; NaN without a lock) and steps since it was last updated, and the track nearest the true
-    target within ``TRUTH_REACH`` (None: no such track, the target is not tracked) with its steps unseen."""
+    target within ``TRUTH_REACH`` (None: no such track, the target is not tracked) with its steps unseen
+    and its age (steps since it was born)."""
 
     lock: int | None
     error: float
     lock_unseen: int | None
     target_track: int | None
     target_unseen: int | None
+    target_age: int | None = None
 
 
 def first_slip(trace: list[LockStep]) -> str | None:
@@ -108,7 +111,8 @@ def first_slip(trace: list[LockStep]) -> str | None:
     * ``took another detection``: the locked track was matched to someone else's detection;
     * ``no lock``: the memory held no target;
 
-    each followed by where the true target's detections went: to another track, or nowhere (undetected)."""
+    each followed by where the true target's detections went: to another track (with its age: a young one
+    was born from them after the lock lost them), or nowhere (undetected)."""
     off = [not (step.error <= SLIP_ERROR) for step in trace]
     start = next((t for t in range(len(off) - SLIP_STEPS + 1) if all(off[t:t + SLIP_STEPS])), None)
     if start is None:
@@ -122,7 +126,7 @@ def first_slip(trace: list[LockStep]) -> str | None:
         how = "took another detection"
     # TRUTH_REACH < SLIP_ERROR: the track near the target is never the lock here
     target = "target not tracked" if step.target_track is None else \
-        f"target on track {step.target_track} ({step.target_unseen} steps unmatched)"
+        f"target on track {step.target_track} ({step.target_age} steps old, {step.target_unseen} unmatched)"
     return f"step {start}: lock {step.lock} {how}, {step.error:.2f} m off; {target}"
 
 

@@ -22,9 +22,10 @@ def test_a_lock_that_stays_on_target_or_strays_briefly_never_slips():
 
 
 def test_a_coasting_lock_whose_target_went_to_another_track_is_told_apart():
-    drift = [LockStep(lock=0, error=1.2 + 0.1 * k, lock_unseen=4 + k, target_track=7, target_unseen=0) for k in range(8)]
+    drift = [LockStep(lock=0, error=1.2 + 0.1 * k, lock_unseen=4 + k, target_track=7, target_unseen=0, target_age=3 + k)
+             for k in range(8)]
     assert first_slip(on_target(20) + drift) == \
-        "step 20: lock 0 coasting (4 steps unmatched), 1.20 m off; target on track 7 (0 steps unmatched)"
+        "step 20: lock 0 coasting (4 steps unmatched), 1.20 m off; target on track 7 (3 steps old, 0 unmatched)"
 
 
 def test_a_lock_fed_by_someone_else_and_a_missing_lock_are_named():
