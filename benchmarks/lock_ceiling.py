@@ -100,7 +100,7 @@ class LockStep:
     lock_unseen: int | None
     target_track: int | None
     target_unseen: int | None
-    target_age: int | None = None
+    target_age: int | None
 
 
 def first_slip(trace: list[LockStep]) -> str | None:
@@ -111,23 +111,22 @@ def first_slip(trace: list[LockStep]) -> str | None:
     * ``took another detection``: the locked track was matched to someone else's detection;
     * ``no lock``: the memory held no target;
 
-    each followed by where the true target's detections went: to another track (with its age: a young one
-    was born from them after the lock lost them), or nowhere (undetected)."""
+    each followed by where the true target's detections went: to another track (with its age; a young one
+    was most likely born from them once they stopped matching the lock), or nowhere (undetected)."""
     off = [not (step.error <= SLIP_ERROR) for step in trace]
     start = next((t for t in range(len(off) - SLIP_STEPS + 1) if all(off[t:t + SLIP_STEPS])), None)
     if start is None:
         return None
     step = trace[start]
     if step.lock is None:
-        how = "no lock"
-    elif step.lock_unseen:
-        how = f"coasting ({step.lock_unseen} steps unmatched)"
+        lock = "no lock"
     else:
-        how = "took another detection"
+        how = f"coasting ({step.lock_unseen} steps unmatched)" if step.lock_unseen else "took another detection"
+        lock = f"lock {step.lock} {how}, {step.error:.2f} m off"
     # TRUTH_REACH < SLIP_ERROR: the track near the target is never the lock here
     target = "target not tracked" if step.target_track is None else \
         f"target on track {step.target_track} ({step.target_age} steps old, {step.target_unseen} unmatched)"
-    return f"step {start}: lock {step.lock} {how}, {step.error:.2f} m off; {target}"
+    return f"step {start}: {lock}; {target}"
 
 
 def run_pipeline(args: argparse.Namespace) -> list[dict]:
@@ -139,7 +138,8 @@ def run_pipeline(args: argparse.Namespace) -> list[dict]:
     for index in range(args.episodes):
         records.append(run_episode(env, driver, index))
         if args.trace and not records[-1]["success"]:
-            print(f"episode {index} ({records[-1]['end_reason']}): {first_slip(driver.trace) or 'the lock stayed on target'}")
+            slip = first_slip(driver.trace) or "the lock stayed on target"
+            print(f"episode {index} ({records[-1]['end_reason']}): {slip}")
     env.close()
     return records
 

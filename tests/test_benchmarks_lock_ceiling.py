@@ -4,7 +4,8 @@ import importlib.util
 import sys
 from pathlib import Path
 
-spec = importlib.util.spec_from_file_location("lock_ceiling", Path(__file__).parents[1] / "benchmarks" / "lock_ceiling.py")
+spec = importlib.util.spec_from_file_location("lock_ceiling",
+                                              Path(__file__).parents[1] / "benchmarks" / "lock_ceiling.py")
 lock_ceiling = importlib.util.module_from_spec(spec)
 sys.modules[spec.name] = lock_ceiling  # its dataclasses look their module up
 spec.loader.exec_module(lock_ceiling)
@@ -12,12 +13,13 @@ LockStep, first_slip = lock_ceiling.LockStep, lock_ceiling.first_slip
 
 
 def on_target(n):
-    return [LockStep(lock=0, error=0.1, lock_unseen=0, target_track=0, target_unseen=0)] * n
+    return [LockStep(lock=0, error=0.1, lock_unseen=0, target_track=0, target_unseen=0, target_age=9)] * n
 
 
 def test_a_lock_that_stays_on_target_or_strays_briefly_never_slips():
     assert first_slip(on_target(50)) is None
-    brief = [LockStep(lock=0, error=1.5, lock_unseen=0, target_track=3, target_unseen=0)] * (lock_ceiling.SLIP_STEPS - 1)
+    stray = LockStep(lock=0, error=1.5, lock_unseen=0, target_track=3, target_unseen=0, target_age=2)
+    brief = [stray] * (lock_ceiling.SLIP_STEPS - 1)
     assert first_slip(on_target(10) + brief + on_target(10)) is None
 
 
@@ -29,7 +31,8 @@ def test_a_coasting_lock_whose_target_went_to_another_track_is_told_apart():
 
 
 def test_a_lock_fed_by_someone_else_and_a_missing_lock_are_named():
-    stolen = [LockStep(lock=2, error=1.5, lock_unseen=0, target_track=None, target_unseen=None)] * 6
+    stolen = [LockStep(lock=2, error=1.5, lock_unseen=0, target_track=None, target_unseen=None, target_age=None)] * 6
     assert first_slip(on_target(3) + stolen) == "step 3: lock 2 took another detection, 1.50 m off; target not tracked"
-    empty = [LockStep(lock=None, error=float("nan"), lock_unseen=None, target_track=5, target_unseen=2)] * 6
-    assert first_slip(empty).startswith("step 0: lock None no lock")
+    empty = [LockStep(lock=None, error=float("nan"), lock_unseen=None, target_track=5, target_unseen=2,
+                      target_age=12)] * 6
+    assert first_slip(empty) == "step 0: no lock; target on track 5 (12 steps old, 2 unmatched)"
