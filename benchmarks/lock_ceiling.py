@@ -74,13 +74,7 @@ class TruthLock:
         nearest = min(live, key=lambda t: float(np.linalg.norm(t.x[:2] - truth))) if live else None
         if nearest is not None and np.linalg.norm(nearest.x[:2] - truth) >= TRUTH_REACH:
             nearest = None
-        self.trace.append(LockStep(
-            lock=None if chosen is None else chosen.id,
-            error=float("nan") if chosen is None else float(np.linalg.norm(chosen.x[:2] - truth)),
-            lock_unseen=None if chosen is None else int(chosen.time_since_update),
-            target_track=None if nearest is None else nearest.id,
-            target_unseen=None if nearest is None else int(nearest.time_since_update),
-            target_age=None if nearest is None else int(nearest.age)))
+        self.trace.append(LockStep.seen(chosen, nearest, truth))
         if not self.force or nearest is None:
             return chosen
         selector = self.memory.selector
@@ -101,6 +95,17 @@ class LockStep:
     target_track: int | None
     target_unseen: int | None
     target_age: int | None
+
+    @classmethod
+    def seen(cls, lock, target, truth: np.ndarray) -> "LockStep":
+        """The step of a locked track ``lock`` and the track ``target`` holding the true target (either
+        may be None), ``truth`` (2,) the true target in the odometry frame (m)."""
+        return cls(lock=None if lock is None else lock.id,
+                   error=float("nan") if lock is None else float(np.linalg.norm(lock.x[:2] - truth)),
+                   lock_unseen=None if lock is None else int(lock.time_since_update),
+                   target_track=None if target is None else target.id,
+                   target_unseen=None if target is None else int(target.time_since_update),
+                   target_age=None if target is None else int(target.age))
 
 
 def first_slip(trace: list[LockStep]) -> str | None:
