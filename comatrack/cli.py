@@ -18,7 +18,8 @@ def _bench(args: argparse.Namespace) -> int:
 
     config = BenchConfig(suite=args.suite, split=args.split, policy=args.policy, opponent_policy=args.opponent_policy,
                          episodes=args.episodes, workers=args.workers, out=args.out, episodes_file=args.episodes_file,
-                         seed=args.seed, overrides=tuple(args.set), plugins=PLUGINS)
+                         seed=args.seed, overrides=tuple(args.set), opponent_overrides=tuple(args.opponent_set),
+                         plugins=PLUGINS)
     summary = run_bench(config, progress=not args.quiet)
     print(summary_table([summary]), end="")
     print(f"SR {summary['SR']:.1f}  TR {summary['TR']:.1f}  CR {summary['CR']:.1f}  (written to {args.out})")
@@ -111,7 +112,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="expert, gt-servo, classical, oracle, learned or a policy config file (.json/.yaml)")
     bench.add_argument("--set", action="append", default=[], metavar="SLOT=NAME",
                        help="swap a stage (proposer=flow) or set a parameter (proposer.follow_distance=2.0)")
-    bench.add_argument("--opponent-policy", default=None, help="duel-competitive opponent (default: --policy)")
+    bench.add_argument("--opponent-policy", default=None,
+                       help="duel-competitive opponent (default: --policy, with the --set items)")
+    bench.add_argument("--opponent-set", action="append", default=[], metavar="SLOT=NAME",
+                       help="--set for the --opponent-policy (which never takes the tracker's --set items)")
     bench.add_argument("--episodes", type=int, default=None, help="run only the first N episodes")
     bench.add_argument("--workers", type=int, default=1)
     bench.add_argument("--out", default="runs/bench")

@@ -93,6 +93,35 @@ def test_resume_keeps_records_of_other_overrides_apart(tmp_path):
     assert _done(log, lambda index: "abc", 1, run_label(swapped)) == {}
 
 
+def test_a_named_opponent_takes_its_own_set_items_and_never_the_trackers(tmp_path):
+    from comatrack.sim.bench import make_env, opponent_overrides, run_label
+
+    built: list[tuple[str, tuple[str, ...]]] = []
+
+    def factory(env, robot, overrides):
+        built.append((robot, tuple(overrides)))
+        return lambda observation, info: np.zeros(3)
+
+    register_policy("overrides-probe", PolicySpec(factory, sensors="none"))
+    named = BenchConfig(suite="duel-competitive", split="val", policy="overrides-probe", overrides=("a.x=1",),
+                        opponent_policy="overrides-probe", opponent_overrides=("b.y=2",))
+    make_env(named).close()
+    assert built == [("opponent", ("b.y=2",))]
+    make_env(BenchConfig(suite="duel-competitive", split="val", policy="overrides-probe", overrides=("a.x=1",))).close()
+    assert built[-1] == ("opponent", ("a.x=1",))  # playing itself, the opponent is the tracker's policy
+    assert run_label(named) == "overrides-probe --set a.x=1 vs overrides-probe --set b.y=2"
+    assert run_label(named) != run_label(BenchConfig(suite="duel-competitive", policy="overrides-probe",
+                                                     overrides=("a.x=1",), opponent_policy="overrides-probe"))
+    with pytest.raises(ValueError, match="needs a named opponent_policy"):
+        opponent_overrides(BenchConfig(suite="duel-competitive", policy="learned", opponent_overrides=("b.y=2",)))
+
+
+def test_bench_refuses_opponent_set_without_an_opponent_policy(tmp_path, capsys):
+    code = main(["bench", "--suite", "duel-competitive", "--split", "val", "--policy", "expert", "--episodes", "1",
+                 "--opponent-set", "proposer=pursuit", "--out", str(tmp_path)])
+    assert code == 2 and "needs a named opponent_policy" in capsys.readouterr().err
+
+
 def test_resume_fingerprints_only_the_episodes_it_has_records_of(tmp_path):
     """A fresh run of generated (val/train) episodes must not generate every episode in the main process
     just to compare hashes: only indices with a record of this run's policy are fingerprinted."""

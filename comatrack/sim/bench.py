@@ -85,12 +85,27 @@ class BenchConfig:
     episodes_file: str | None = None
     seed: int = 0
     overrides: tuple[str, ...] = ()
-    """``slot=name`` / ``slot.param=value`` items handed to pipeline policies (``--set``)."""
+    """``slot=name`` / ``slot.param=value`` items handed to the tracker's pipeline policy (``--set``), and to
+    the duel-competitive opponent's when it plays itself (no ``opponent_policy``)."""
+    opponent_overrides: tuple[str, ...] = ()
+    """The same items for a named ``opponent_policy`` (``--opponent-set``): the tracker's ``overrides`` never
+    reach a named opponent, so an ablation is measured against the opponent as named."""
     plugins: tuple[str, ...] = ()
     """Modules imported in every worker before policies are looked up (they register policies)."""
 
 
 _WORKER: dict[str, Any] = {}
+
+
+def opponent_overrides(config: BenchConfig) -> tuple[str, ...]:
+    """The ``--set`` items the duel-competitive opponent is built with: the tracker's when it plays itself,
+    else its own (``opponent_overrides``)."""
+    if config.opponent_policy is None:
+        if config.opponent_overrides:
+            raise ValueError("opponent_overrides (--opponent-set) needs a named opponent_policy (--opponent-policy); "
+                             "without one the opponent plays the tracker's policy with its --set items")
+        return config.overrides
+    return config.opponent_overrides
 
 
 def make_env(config: BenchConfig) -> TrackEnv:
@@ -104,7 +119,7 @@ def make_env(config: BenchConfig) -> TrackEnv:
                    observe_segmentation=spec.observe_segmentation or (
                        config.suite == "duel-competitive" and opponent_spec.observe_segmentation))
     if config.suite == "duel-competitive":
-        env.opponent_policy_arg = opponent_spec.factory(env, OPPONENT, config.overrides)
+        env.opponent_policy_arg = opponent_spec.factory(env, OPPONENT, opponent_overrides(config))
     return env
 
 
@@ -116,12 +131,15 @@ def load_plugins(config: BenchConfig) -> None:
 
 
 def run_label(config: BenchConfig) -> str:
-    """What a record was made by: the policy, its ``--set`` overrides and a non-default opponent.
+    """What a record was made by: the policy, its ``--set`` overrides and a named opponent with its own
+    (``learned --set a=1 vs learned --set b=2``).
 
-    A resumed run reuses only records with the same label, so changing a stage never mixes results."""
+    A resumed run reuses only records with the same label, so changing a stage never mixes results. (Before
+    ``--opponent-set`` a named opponent also took the tracker's items; its records, labelled ``...
+    --opponent-policy NAME``, are not reused.)"""
     label = config.policy + "".join(f" --set {item}" for item in config.overrides)
     if config.opponent_policy is not None and config.suite == "duel-competitive":
-        label += f" --opponent-policy {config.opponent_policy}"
+        label += f" vs {config.opponent_policy}" + "".join(f" --set {item}" for item in config.opponent_overrides)
     return label
 
 
@@ -243,6 +261,7 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
     policy_spec(config.policy)
     if config.opponent_policy is not None:
         policy_spec(config.opponent_policy)
+    opponent_overrides(config)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     with _sole_writer(out):
@@ -366,6 +385,7 @@ def write_summary(config: BenchConfig, records: list[dict[str, Any]], out: Path)
     metrics = summarize(outcomes, [int(r["reference_length"]) for r in records], seed=config.seed)
     summary = {"suite": config.suite, "split": config.split, "policy": config.policy, "label": run_label(config),
                "overrides": list(config.overrides),
+               "opponent_overrides": list(opponent_overrides(config)) if config.suite == "duel-competitive" else [],
                "opponent_policy": config.opponent_policy or (config.policy if config.suite.startswith("duel") else None),
                **metrics, "environment": run_environment(records)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
