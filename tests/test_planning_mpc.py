@@ -17,7 +17,7 @@ from comatrack.contract import (
 from comatrack.planning.kinematics import (
     brake_velocities, casadi_step, lidar_points, rollout, shift_velocities, waypoints_to_velocities,
 )
-from comatrack.planning.mpc import MPCConfig, MPCSafetyFilter
+from comatrack.planning.mpc import MPCConfig, MPCSafetyFilter, detour_waypoints
 from comatrack.planning.mpc_reference import IpoptReference
 from comatrack.planning.passthrough import PassthroughFilter
 from comatrack.registry import build, names
@@ -246,6 +246,45 @@ def test_squeezed_between_an_opponent_and_a_wall_it_falls_in_behind_instead_of_b
     assert plan.waypoints[-1, 0] > 0.2  # but still moving on
 
 
+def test_detour_waypoints_move_only_the_waypoints_inside_the_disc_to_its_edge() -> None:
+    waypoints = rollout(np.tile([1.5, 0.0, 0.0], (5, 1)))
+    centres, radii = np.tile([0.9, 0.1], (5, 1)), np.full(5, 0.7)
+    for side in (1.0, -1.0):
+        bent = detour_waypoints(waypoints, centres, radii, side)
+        inside = np.linalg.norm(waypoints[:, :2] - centres, axis=1) < radii
+        np.testing.assert_allclose(np.linalg.norm(bent[inside, :2] - centres[inside], axis=1), radii[inside])
+        assert np.all(side * (bent[inside, 1] - centres[inside, 1]) > 0)  # on that side of the heading (+x)
+        np.testing.assert_array_equal(bent[~inside], waypoints[~inside])
+        np.testing.assert_array_equal(bent[:, [0, 2]], waypoints[:, [0, 2]])  # sideways only
+    assert detour_waypoints(waypoints, centres + [0.0, 3.0], radii, 1.0) is None
+
+
+def test_detour_restart_passes_an_opponent_the_local_plan_stops_behind() -> None:
+    """Duel-competitive val episode 2, step 206 (inputs rounded): the opponent cuts in 0.7 m ahead, a wall
+    0.6 m behind. Linearised at the proposal, through the opponent, the SQP settles on a plan that turns
+    away and covers 0.9 m; from the proposal bent round its left it follows the proposal's heading 1.2 m."""
+    proposal = np.array([[0.32, -0.02, -0.3], [0.74, -0.02, -0.28], [1.13, -0.12, -0.31], [1.4, -0.22, -0.39],
+                         [1.56, -0.36, -0.29]])
+    state = RobotState(np.array([0.9, 0.34, 1.06]))
+    opponent = OpponentBelief(np.array([0.71, -0.2]), np.array([1.28, 0.93]),
+                              np.diag([0.002, 0.004, 0.065, 0.082]), True, 0)
+    x = [0.6, 0.59, 0.61, 0.59, 0.61, 0.58, 0.58, -0.6, 0.57, 0.56, -0.62, -0.61, 0.56, -0.63, -0.64, -0.7, -0.65,
+         -0.67, -0.78, -0.69, -0.71, -0.9, -0.74, -0.77]
+    y = [-0.09, -0.13, -0.06, -0.16, -0.03, -0.19, -0.22, 0.16, -0.25, -0.29, 0.13, 0.2, -0.32, 0.24, 0.28, 0.11,
+         0.33, 0.39, 0.08, 0.45, 0.52, 0.05, 0.6, 0.69]
+    obstacles = Obstacles(opponent, np.column_stack([x, y]))
+    local = MPCSafetyFilter(CFG).certify(proposal, state, obstacles)
+    config = MPCConfig(detour_correction=0.5)
+    mpc = MPCSafetyFilter(config)
+    plan = mpc.certify(proposal, state, obstacles)
+    assert local.success and np.linalg.norm(local.waypoints[-1, :2]) < 1.0
+    assert plan.success and mpc.last_info["detour"] == 1.0 and plan.correction < local.correction
+    assert plan.waypoints[-1, 0] > 1.1
+    assert np.min(opponent_clearance(plan.velocities, opponent, config)) >= -config.clearance_tolerance
+    dist = np.linalg.norm(plan.waypoints[:, None, :2] - obstacles.points[None], axis=-1)
+    assert np.all(dist >= ROBOT_RADIUS + config.margin - config.clearance_tolerance)
+
+
 def test_safe_plan_is_returned_unchanged(mpc: MPCSafetyFilter) -> None:
     rng = np.random.default_rng(5)
     for _ in range(20):
@@ -339,7 +378,8 @@ def test_never_raises_on_bad_input(mpc: MPCSafetyFilter, case: str) -> None:
 @pytest.mark.parametrize("field,value", [("horizon", 0), ("dt", -0.1), ("margin", -1.0), ("max_speed", (1.0, 1.0)),
                                          ("replan_dt", 0.5), ("slack_quadratic", 0.0), ("weight_velocity", (1, 0, 1)),
                                          ("polish_refine_iter", 1.5), ("polish_refine_iter", -1),
-                                         ("target_distance", -0.5)])
+                                         ("target_distance", -0.5), ("detour_correction", -0.1),
+                                         ("detour_clearance", -0.1)])
 def test_config_rejects_invalid_parameters(field: str, value) -> None:
     with pytest.raises(ValueError, match=field):
         MPCConfig(**{field: value})

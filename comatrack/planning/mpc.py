@@ -44,6 +44,9 @@ in place on numpy buffers. The QP is solved in two OSQP stages (``eps_first``, t
 the first answer is not yet a KKT point to ``eps_abs``). When that SQP certifies nothing it runs once more
 from the braking plan (``brake_restart``): the keep-out half-planes of an opponent linearised beside it
 and of a wall on the other side can exclude each other where a plan behind the opponent clears both.
+With ``detour_correction`` set (off by default), a plan that changes the proposal that much while the
+proposal runs into the opponent's disc is compared with the SQP's answers from the proposal bent round
+either side of the opponent (:func:`detour_waypoints`), and the one of least tracking cost is kept.
 With still no certified iterate, the fallback chain runs: the previous certified plan shifted by one
 control step if it is still clear of the current obstacles and reachable from the current velocity, else a
 brake at the acceleration limits; both with ``success=False``. ``certify`` never raises.
@@ -142,6 +145,17 @@ class MPCConfig:
     """When the SQP from the first point certifies nothing, run it again from the braking plan. Linearised
     beside the opponent, its keep-out half-plane faces away from a wall on the other side and the QP is
     infeasible, while a plan behind the opponent clears both (duel-competitive test episode 94)."""
+    detour_correction: float = 0.0
+    """Detour restarts (0: off): when the certified plan changes the proposed velocities by more than this
+    (``CertifiedPlan.correction``, m/s) and the proposal runs into the opponent's keep-out disc, run the SQP
+    again from the proposal bent around the disc on either side (:func:`detour_waypoints`) and keep the
+    certified plan of least tracking cost. Linearised at a path through the opponent, its keep-out
+    half-plane faces the robot, and the SQP can settle on a plan that stops or turns away where one round
+    the opponent's other side follows the proposal (duel-competitive val episode 2, step 206). Off by
+    default: in closed loop it helped the tracker only against an opponent without it (README, "Where
+    duel-competitive episodes fail")."""
+    detour_clearance: float = 0.1
+    """How far outside the opponent's keep-out radius a detour's waypoints are bent (m)."""
     sqp_tolerance: float = 1e-2
     """Stop iterating when the iterate moves the velocities by less than this (max abs, m/s or rad/s)."""
     eps_abs: float = 1e-6
@@ -175,7 +189,7 @@ class MPCConfig:
                      "weight_position", "weight_heading", "eps_first"):
             _checks.positive(name, getattr(self, name))
         for name in ("replan_dt", "margin", "backoff", "target_distance", "point_separation", "sqp_cost_tolerance", "covariance_scale", "max_inflation", "max_slack",
-                     "clearance_tolerance", "eps_rel"):
+                     "clearance_tolerance", "eps_rel", "detour_correction", "detour_clearance"):
             _checks.non_negative(name, getattr(self, name))
         if self.replan_dt > self.dt:
             raise ValueError(f"replan_dt must be <= dt ({self.dt}), got {self.replan_dt}")
@@ -492,6 +506,26 @@ def tunnel_aware_anchors(path: np.ndarray, row_step: np.ndarray, centres: np.nda
     first = np.argmax(hits, axis=1)
     anchors[tunnelled] = path[first[tunnelled]]
     return anchors
+
+
+def detour_waypoints(waypoints: np.ndarray, centres: np.ndarray, radii: np.ndarray, side: float) -> np.ndarray | None:
+    """The waypoints (H, 3) with each one inside its step's disc (centres (H, 2), radii (H,), m) moved
+    sideways, across the direction from the robot to the last waypoint, to the disc's edge on the
+    ``side`` (+1 left, -1 right) of the path; headings unchanged. ``None`` when no waypoint is inside a
+    disc or the path is too short (under 1 cm) to have sides."""
+    w = np.array(waypoints, dtype=float).reshape(-1, 3)
+    heading = w[-1, :2]
+    length = float(np.hypot(*heading))
+    offset = w[:, :2] - centres
+    inside = np.einsum("ij,ij->i", offset, offset) < radii ** 2
+    if length < 0.01 or not inside.any():
+        return None
+    normal = side * np.array([-heading[1], heading[0]]) / length
+    along = offset @ normal
+    # the shift s >= 0 along the normal that puts the waypoint on the circle: |offset + s n| = r
+    shift = -along + np.sqrt(np.maximum(along ** 2 - np.einsum("ij,ij->i", offset, offset) + radii ** 2, 0.0))
+    w[inside, :2] += shift[inside, None] * normal
+    return w
 
 
 def plan_cost(u: np.ndarray, poses: np.ndarray, lin: Linearization, config: MPCConfig) -> float:
@@ -868,6 +902,8 @@ class MPCSafetyFilter:
             best = self._sqp(call, brake_velocities(call.v0, cfg.horizon, cfg.dt, cfg.max_accel), steps, centres,
                              radii, info)
             info["restart"] = {k: first[k] for k in ("iterations", "status", "reason") if k in first}
+        if cfg.detour_correction > 0 and discs[0] is not None and (best is None or best.correction > cfg.detour_correction):
+            best = self._detour(call, w, discs[0], best, steps, centres, radii, info)
         if best is not None:
             info.pop("reason", None)
         return best, info
@@ -911,6 +947,27 @@ class MPCSafetyFilter:
             if before is not None and np.max(np.abs(u - before)) <= cfg.sqp_tolerance:
                 break  # a 2-cycle (the anchors switch back and forth): the best of the two is kept
             before, u_bar = lin.u_bar, (u if certified else 0.5 * (lin.u_bar + u))
+        return best
+
+    def _detour(self, call: _CallData, waypoints: np.ndarray, opponent: tuple[np.ndarray, np.ndarray],
+                best: CertifiedPlan | None, steps: np.ndarray, centres: np.ndarray, radii: np.ndarray,
+                info: dict) -> CertifiedPlan | None:
+        """``best`` or a certified plan of lower tracking cost from an SQP run at the proposal ``waypoints``
+        (H, 3) bent around the ``opponent`` disc (centres (H, 2), radii (H,)) on its left or its right;
+        ``info`` gets their solve time and, when one wins, ``detour`` (+1 left, -1 right)."""
+        cfg = self.config
+        best_cost = info.get("cost", math.inf) if best is not None else math.inf
+        for side in (1.0, -1.0):
+            bent = detour_waypoints(waypoints, opponent[0], opponent[1] + cfg.detour_clearance, side)
+            if bent is None:
+                return best  # the proposal stays out of the disc: nothing to go around
+            trial: dict = {"iterations": 0, "solve_time": 0.0}
+            u_bar = project_velocities(waypoints_to_velocities(bent, cfg.dt), call.v0, cfg)
+            plan = self._sqp(call, u_bar, steps, centres, radii, trial)
+            info["solve_time"] += trial["solve_time"]
+            if plan is not None and trial["cost"] < best_cost:
+                best, best_cost = plan, trial["cost"]
+                info.update(detour=side, cost=trial["cost"], clearance=trial["clearance"], status=trial["status"])
         return best
 
     def _clear_proposal(self, call: _CallData, steps: np.ndarray, centres: np.ndarray,
