@@ -9,7 +9,8 @@ forced onto the track nearest the true target (privileged), or the expert at ano
 Runs the first ``--episodes`` episodes of the split in this process (one torch thread) and prints SR / TR
 / CR and how the failures ended. With ``--truth-lock``, after each memory update the lock moves to the live
 track (seen within the last 40 steps) nearest the true target when one lies within 0.6 m of it; otherwise
-the memory's own choice stands. Everything else (perception, proposer, safety filter) runs unchanged.
+the memory's own choice stands. Everything else (perception, proposer, safety filter) runs unchanged. In
+duel-competitive the opponent is the ``--policy`` preset as shipped (``--set`` changes the tracker alone).
 With ``--trace`` the lock is only watched: each failed episode prints where its lock first left the
 true target (:func:`first_slip`) and how.
 """
@@ -135,7 +136,8 @@ def first_slip(trace: list[LockStep]) -> str | None:
 
 
 def run_pipeline(args: argparse.Namespace) -> list[dict]:
-    env = make_env(BenchConfig(suite=args.suite, split=args.split, policy=args.policy))
+    # in duel-competitive the opponent is the preset as shipped: --set changes the tracker alone
+    env = make_env(BenchConfig(suite=args.suite, split=args.split, policy=args.policy, opponent_policy=args.policy))
     policy = TrackingPolicy(preset(args.policy).with_overrides(args.set))
     watch = args.truth_lock or args.trace
     driver = TruthLock(policy, env, force=args.truth_lock) if watch else policy
