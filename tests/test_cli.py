@@ -26,6 +26,16 @@ def test_generate_writes_a_valid_file_with_expert_reference_lengths(episodes_fil
     assert len(episodes) == 2 and all(e.reference_length > 1 for e in episodes)
 
 
+def test_run_environment_records_the_cpu_dispatch_variables_set(monkeypatch):
+    from comatrack.sim.bench import DISPATCH_VARIABLES, run_environment
+
+    for name in DISPATCH_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    assert run_environment()["dispatch"] == {}
+    monkeypatch.setenv("ATEN_CPU_CAPABILITY", "avx2")
+    assert run_environment()["dispatch"] == {"ATEN_CPU_CAPABILITY": "avx2"}
+
+
 def test_bench_writes_outputs_and_resumes(tmp_path, episodes_file, capsys):
     out = tmp_path / "run"
     args = ["bench", "--suite", "stt", "--split", "val", "--policy", "expert", "--episodes-file", str(episodes_file),

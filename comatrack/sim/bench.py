@@ -343,6 +343,9 @@ def _run(config: BenchConfig, out: Path, progress: bool) -> dict[str, Any]:
 RECORDED_VERSIONS = ("comatrack", "numpy", "scipy", "torch", "opencv-python-headless", "filterpy", "casadi", "osqp",
                      "pybullet", "gymnasium")
 """Packages whose versions ``summary.json`` records."""
+DISPATCH_VARIABLES = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "NPY_DISABLE_CPU_FEATURES", "OPENCV_CPU_DISABLE")
+"""Environment variables that cut down torch's, oneDNN's, numpy's and OpenCV's CPU dispatch; ``summary.json``
+records those set (README, "Command line": with all four an AVX-512 machine gave an AVX2 one's figures)."""
 
 
 def _cpu_model() -> str:
@@ -355,10 +358,11 @@ def _cpu_model() -> str:
 
 
 def run_environment(records: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
-    """What a run's records depend on beyond the code and the episodes: package versions, the CPU, and
-    torch's kernel sets (``torch_cpu_capability``: those the ``records`` name, each worker's, else this
-    process's when a stage has loaded torch). Learned stages round differently on another CPU, and a
-    closed loop turns that into other episodes (README, "Command line")."""
+    """What a run's records depend on beyond the code and the episodes: package versions, the CPU, the
+    ``DISPATCH_VARIABLES`` set (``dispatch``), and torch's kernel sets (``torch_cpu_capability``: those the
+    ``records`` name, each worker's, else this process's when a stage has loaded torch). Learned stages
+    round differently on another CPU, and a closed loop turns that into other episodes (README, "Command
+    line")."""
     from importlib import metadata
 
     versions: dict[str, str | None] = {}
@@ -368,7 +372,9 @@ def run_environment(records: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
         except metadata.PackageNotFoundError:
             versions[name] = None
     environment: dict[str, Any] = {"python": platform.python_version(), "machine": platform.machine(),
-                                   "cpu": _cpu_model(), "cpu_count": os.cpu_count(), "versions": versions}
+                                   "cpu": _cpu_model(), "cpu_count": os.cpu_count(), "versions": versions,
+                                   "dispatch": {name: os.environ[name] for name in DISPATCH_VARIABLES
+                                                if name in os.environ}}
     capabilities = sorted({r["torch_cpu_capability"] for r in records if "torch_cpu_capability" in r})
     if not capabilities:
         capabilities = [c for c in [_torch_cpu_capability()] if c is not None]
