@@ -36,6 +36,25 @@ def test_run_environment_records_the_cpu_dispatch_variables_set(monkeypatch):
     assert run_environment()["dispatch"] == {"ATEN_CPU_CAPABILITY": "avx2"}
 
 
+def test_each_record_names_the_cpu_dispatch_variables_it_was_made_with(tmp_path, episodes_file, monkeypatch,
+                                                                       capsys):
+    from comatrack.sim.bench import DISPATCH_VARIABLES
+
+    for name in DISPATCH_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    base = ["bench", "--suite", "stt", "--split", "val", "--policy", "expert", "--episodes-file", str(episodes_file),
+            "--episodes", "1", "--quiet"]
+    assert main(base + ["--out", str(tmp_path / "plain")]) == 0
+    assert "cpu_dispatch" not in json.loads((tmp_path / "plain" / "episodes.jsonl").read_text())
+    monkeypatch.setenv("NPY_DISABLE_CPU_FEATURES", "X86_V4")  # read by numpy at import only: no effect here
+    assert main(base + ["--out", str(tmp_path / "cut")]) == 0
+    record = json.loads((tmp_path / "cut" / "episodes.jsonl").read_text())
+    assert record["cpu_dispatch"] == {"NPY_DISABLE_CPU_FEATURES": "X86_V4"}
+    capsys.readouterr()
+    assert main(["compare", str(tmp_path / "plain"), str(tmp_path / "cut")]) == 0
+    assert "paired episodes: 1 (1 with the same outcome record" in capsys.readouterr().out
+
+
 def test_bench_writes_outputs_and_resumes(tmp_path, episodes_file, capsys):
     out = tmp_path / "run"
     args = ["bench", "--suite", "stt", "--split", "val", "--policy", "expert", "--episodes-file", str(episodes_file),

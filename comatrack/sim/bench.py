@@ -226,6 +226,9 @@ def _worker_run(index: int) -> dict[str, Any]:
     record["policy"] = _WORKER["policy_name"]
     if _WORKER["torch_cpu_capability"] is not None:
         record["torch_cpu_capability"] = _WORKER["torch_cpu_capability"]
+    dispatch = cpu_dispatch()
+    if dispatch:
+        record["cpu_dispatch"] = dispatch
     return record
 
 
@@ -348,6 +351,11 @@ DISPATCH_VARIABLES = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "NPY_DISABLE_
 records those set (README, "Command line": with all four an AVX-512 machine gave an AVX2 one's figures)."""
 
 
+def cpu_dispatch() -> dict[str, str]:
+    """The ``DISPATCH_VARIABLES`` set in this process's environment, by name."""
+    return {name: os.environ[name] for name in DISPATCH_VARIABLES if name in os.environ}
+
+
 def _cpu_model() -> str:
     try:
         with open("/proc/cpuinfo") as handle:
@@ -359,7 +367,8 @@ def _cpu_model() -> str:
 
 def run_environment(records: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
     """What a run's records depend on beyond the code and the episodes: package versions, the CPU, the
-    ``DISPATCH_VARIABLES`` set (``dispatch``), and torch's kernel sets (``torch_cpu_capability``: those the
+    ``DISPATCH_VARIABLES`` set here (``dispatch``; each record made with some names them as
+    ``cpu_dispatch``), and torch's kernel sets (``torch_cpu_capability``: those the
     ``records`` name, each worker's, else this process's when a stage has loaded torch). Learned stages
     round differently on another CPU, and a closed loop turns that into other episodes (README, "Command
     line")."""
@@ -373,8 +382,7 @@ def run_environment(records: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
             versions[name] = None
     environment: dict[str, Any] = {"python": platform.python_version(), "machine": platform.machine(),
                                    "cpu": _cpu_model(), "cpu_count": os.cpu_count(), "versions": versions,
-                                   "dispatch": {name: os.environ[name] for name in DISPATCH_VARIABLES
-                                                if name in os.environ}}
+                                   "dispatch": cpu_dispatch()}
     capabilities = sorted({r["torch_cpu_capability"] for r in records if "torch_cpu_capability" in r})
     if not capabilities:
         capabilities = [c for c in [_torch_cpu_capability()] if c is not None]

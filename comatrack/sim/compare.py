@@ -20,7 +20,7 @@ from scipy.stats import binomtest
 from comatrack.sim.bench import interval_cell, read_records
 from comatrack.sim.metrics import outcome_from_dict, summarize
 
-RUN_ONLY_KEYS = frozenset({"wall_time_s", "policy", "torch_cpu_capability"})
+RUN_ONLY_KEYS = frozenset({"wall_time_s", "policy", "torch_cpu_capability", "cpu_dispatch"})
 """Record fields that describe the run, not the episode's outcome (left out of "unchanged")."""
 
 
