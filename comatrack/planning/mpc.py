@@ -517,13 +517,14 @@ def detour_waypoints(waypoints: np.ndarray, centres: np.ndarray, radii: np.ndarr
     heading = w[-1, :2]
     length = float(np.hypot(*heading))
     offset = w[:, :2] - centres
-    inside = np.einsum("ij,ij->i", offset, offset) < radii ** 2
+    square = np.einsum("ij,ij->i", offset, offset)
+    inside = square < radii ** 2
     if length < 0.01 or not inside.any():
         return None
     normal = side * np.array([-heading[1], heading[0]]) / length
     along = offset @ normal
     # the shift s >= 0 along the normal that puts the waypoint on the circle: |offset + s n| = r
-    shift = -along + np.sqrt(np.maximum(along ** 2 - np.einsum("ij,ij->i", offset, offset) + radii ** 2, 0.0))
+    shift = -along + np.sqrt(np.maximum(along ** 2 - square + radii ** 2, 0.0))
     w[inside, :2] += shift[inside, None] * normal
     return w
 
@@ -902,7 +903,8 @@ class MPCSafetyFilter:
             best = self._sqp(call, brake_velocities(call.v0, cfg.horizon, cfg.dt, cfg.max_accel), steps, centres,
                              radii, info)
             info["restart"] = {k: first[k] for k in ("iterations", "status", "reason") if k in first}
-        if cfg.detour_correction > 0 and discs[0] is not None and (best is None or best.correction > cfg.detour_correction):
+        obstructed = best is None or best.correction > cfg.detour_correction
+        if cfg.detour_correction > 0 and discs[0] is not None and obstructed:
             best = self._detour(call, w, discs[0], best, steps, centres, radii, info)
         if best is not None:
             info.pop("reason", None)

@@ -137,9 +137,12 @@ def run_label(config: BenchConfig) -> str:
     A resumed run reuses only records with the same label, so changing a stage never mixes results. (Before
     ``--opponent-set`` a named opponent also took the tracker's items; its records, labelled ``...
     --opponent-policy NAME``, are not reused.)"""
-    label = config.policy + "".join(f" --set {item}" for item in config.overrides)
+    def with_sets(policy: str, items: tuple[str, ...]) -> str:
+        return policy + "".join(f" --set {item}" for item in items)
+
+    label = with_sets(config.policy, config.overrides)
     if config.opponent_policy is not None and config.suite == "duel-competitive":
-        label += f" vs {config.opponent_policy}" + "".join(f" --set {item}" for item in config.opponent_overrides)
+        label += " vs " + with_sets(config.opponent_policy, config.opponent_overrides)
     return label
 
 
@@ -150,6 +153,7 @@ def _init_worker(config: BenchConfig) -> None:
     _WORKER["policy"] = policy_spec(config.policy).factory(env, "tracker", config.overrides)
     _WORKER["policy_name"] = run_label(config)
     _WORKER["torch_cpu_capability"] = _torch_cpu_capability()  # the policy has loaded its stages by now
+    _WORKER["cpu_dispatch"] = cpu_dispatch()
 
 
 def _loaded_torch() -> Any:
@@ -226,9 +230,8 @@ def _worker_run(index: int) -> dict[str, Any]:
     record["policy"] = _WORKER["policy_name"]
     if _WORKER["torch_cpu_capability"] is not None:
         record["torch_cpu_capability"] = _WORKER["torch_cpu_capability"]
-    dispatch = cpu_dispatch()
-    if dispatch:
-        record["cpu_dispatch"] = dispatch
+    if _WORKER["cpu_dispatch"]:
+        record["cpu_dispatch"] = _WORKER["cpu_dispatch"]
     return record
 
 
