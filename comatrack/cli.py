@@ -1,12 +1,17 @@
 """The ``comatrack`` command line: ``bench``, ``ablate``, ``episodes generate``, ``video``, ``report``,
-``compare``, ``eval-perception``, ``train-perception``, ``collect``, ``train sft`` and ``train grpo``."""
+``compare``, ``eval-perception``, ``train-perception``, ``collect``, ``train sft`` and ``train grpo``; before
+any of them, ``--cpu-dispatch avx2`` runs it with the kernels of an AVX2 machine (:mod:`comatrack.dispatch`)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
 import sys
 from pathlib import Path
+
+from comatrack.dispatch import PROFILES, dispatch_environment, dispatch_problems
 
 SUITE_HELP = "stt, dt, at, duel-static, duel-random or duel-competitive"
 PLUGINS = ("comatrack.pipelines",)
@@ -104,6 +109,9 @@ def _episode_source(parser: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="comatrack", description=__doc__)
+    parser.add_argument("--cpu-dispatch", default="native", choices=PROFILES,
+                        help="avx2: run the command with torch, oneDNN, numpy and OpenCV cut down to AVX2 kernels, "
+                             "so that an AVX-512 machine gives an AVX2 machine's records (before the command)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     bench = sub.add_parser("bench", help="run a policy over a suite and write SR/TR/CR")
@@ -179,12 +187,44 @@ DELEGATED = {"eval-perception": "comatrack.learning.perception_eval",
              "collect": "comatrack.learning.collect", "train": "comatrack.learning.sft"}
 
 
+def _leading_cpu_dispatch(argv: list[str]) -> tuple[str, list[str]]:
+    """The ``--cpu-dispatch`` profile given before the command, and the arguments after it."""
+    if argv and argv[0].startswith("--cpu-dispatch="):
+        return argv[0].split("=", 1)[1], argv[1:]
+    if argv and argv[0] == "--cpu-dispatch" and len(argv) > 1:
+        return argv[1], argv[2:]
+    return "native", argv
+
+
+def _run_with_dispatch(profile: str, argv: list[str]) -> int | None:
+    """Run ``comatrack argv`` in a child process whose environment has ``profile``'s variables and return its
+    exit status; ``None`` when this process already has them and its libraries use the kernels asked for."""
+    wanted = dispatch_environment(profile)
+    if any(os.environ.get(name) != value for name, value in wanted.items()):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        return subprocess.call([sys.executable, "-m", "comatrack.cli", *argv], env={**os.environ, **wanted})
+    problems = dispatch_problems(profile)
+    if problems:
+        raise ValueError(f"--cpu-dispatch {profile} did not take: " + "; ".join(problems))
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv and argv[0] in DELEGATED:  # these parse their own arguments
+    profile, command = _leading_cpu_dispatch(argv)
+    if profile != "native":
+        try:
+            status = _run_with_dispatch(profile, argv)
+        except ValueError as error:
+            print(f"comatrack: error: {error}", file=sys.stderr)
+            return 2
+        if status is not None:
+            return status
+    if command and command[0] in DELEGATED:  # these parse their own arguments
         import importlib
 
-        return int(importlib.import_module(DELEGATED[argv[0]]).main(argv[1:]) or 0)
+        return int(importlib.import_module(DELEGATED[command[0]]).main(command[1:]) or 0)
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)

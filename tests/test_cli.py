@@ -27,7 +27,8 @@ def test_generate_writes_a_valid_file_with_expert_reference_lengths(episodes_fil
 
 
 def test_run_environment_records_the_cpu_dispatch_variables_set(monkeypatch):
-    from comatrack.sim.bench import DISPATCH_VARIABLES, run_environment
+    from comatrack.dispatch import DISPATCH_VARIABLES
+    from comatrack.sim.bench import run_environment
 
     for name in DISPATCH_VARIABLES:
         monkeypatch.delenv(name, raising=False)
@@ -38,7 +39,7 @@ def test_run_environment_records_the_cpu_dispatch_variables_set(monkeypatch):
 
 def test_each_record_names_the_cpu_dispatch_variables_it_was_made_with(tmp_path, episodes_file, monkeypatch,
                                                                        capsys):
-    from comatrack.sim.bench import DISPATCH_VARIABLES
+    from comatrack.dispatch import DISPATCH_VARIABLES
 
     for name in DISPATCH_VARIABLES:
         monkeypatch.delenv(name, raising=False)

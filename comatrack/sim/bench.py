@@ -21,6 +21,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
+from comatrack.dispatch import cpu_dispatch
 from comatrack.sim.baselines import GTServo
 from comatrack.sim.env import TrackEnv
 from comatrack.sim.expert import Expert, ExpertConfig
@@ -349,16 +350,6 @@ def _run(config: BenchConfig, out: Path, progress: bool) -> dict[str, Any]:
 RECORDED_VERSIONS = ("comatrack", "numpy", "scipy", "torch", "opencv-python-headless", "filterpy", "casadi", "osqp",
                      "pybullet", "gymnasium")
 """Packages whose versions ``summary.json`` records."""
-DISPATCH_VARIABLES = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "NPY_DISABLE_CPU_FEATURES", "OPENCV_CPU_DISABLE")
-"""Environment variables that cut down torch's, oneDNN's, numpy's and OpenCV's CPU dispatch; ``summary.json``
-records those set (README, "Command line": with all four an AVX-512 machine gave an AVX2 one's figures)."""
-
-
-def cpu_dispatch() -> dict[str, str]:
-    """The ``DISPATCH_VARIABLES`` set in this process's environment, by name."""
-    return {name: os.environ[name] for name in DISPATCH_VARIABLES if name in os.environ}
-
-
 def _cpu_model() -> str:
     try:
         with open("/proc/cpuinfo") as handle:
