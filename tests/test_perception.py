@@ -16,7 +16,7 @@ from comatrack.perception import (ClassicalDetector, HSVEmbedder, KeywordGrounde
 from comatrack.perception.classical import _ViewCues, cluster_scan
 from comatrack.perception.common import box_iou, clean_lidar
 from comatrack.perception.oracle import mask_boxes
-from comatrack.perception.projection import LidarRefiner, cylinder_box
+from comatrack.perception.projection import LidarRefiner, box_bearings, cylinder_box
 from comatrack.perception.synthetic import (SyntheticPerson, SyntheticRobot, SyntheticScene, make_cameras,
                                             random_scene, render)
 
@@ -570,3 +570,26 @@ def test_detection_scoring_of_robots_counts_only_robots() -> None:
     people_only = DetectionStats()
     score_detections(frame, dets, people_only)
     assert (people_only.tp, people_only.fp, people_only.fn) == (1, 0, 0)
+
+
+def test_box_bearings_are_taken_about_the_robot_origin_for_a_camera_mounted_off_it() -> None:
+    camera = make_cameras(width=640, height=480, mount_offset=0.2)["front"]  # 0.2 m ahead of the origin
+    person = np.array([2.0, -0.5])
+    box = cylinder_box(camera, person, 0.25, 0.0, 1.75)
+    centre, half = box_bearings(camera, box, float(np.linalg.norm(person)))
+    assert abs(centre - np.arctan2(person[1], person[0])) < np.radians(0.5)
+    assert abs(half - np.arcsin(0.25 / np.linalg.norm(person))) < np.radians(0.3)
+    from_camera, _ = box_bearings(camera, box)  # the rays' own directions: the bearing seen from the camera
+    assert abs(from_camera - np.arctan2(person[1], person[0] - 0.2)) < np.radians(0.5)
+    assert abs(from_camera - centre) > np.radians(1.0)
+
+
+def test_box_bearings_ignore_the_distance_for_a_camera_at_the_origin_or_a_box_cut_by_the_image_side() -> None:
+    at_origin = make_cameras(width=640, height=480, mount_offset=0.0)["front"]
+    box = cylinder_box(at_origin, np.array([2.0, -0.5]), 0.25, 0.0, 1.75)
+    assert box_bearings(at_origin, box, 2.06) == box_bearings(at_origin, box)
+    offset = make_cameras(width=640, height=480, mount_offset=0.2)["front"]
+    sliver = np.array([0.0, 100.0, 6.0, 300.0])  # touches the left edge: only part of a body shows
+    assert box_bearings(offset, sliver, 2.0) == box_bearings(offset, sliver)
+    inside = np.array([300.0, 100.0, 340.0, 300.0])
+    assert box_bearings(offset, inside, 0.1) == box_bearings(offset, inside)  # nearer than the camera: unreachable

@@ -307,7 +307,8 @@ class ClassicalDetector:
                 if skin < c.skin_threshold:
                     continue
                 cov = np.eye(2) * (0.1 * float(np.linalg.norm(xy))) ** 2
-                xy, cov, refined = refiner.refine(xy, cov, box_bearings(cue.camera, box), *lidar)
+                xy, cov, refined = refiner.refine(xy, cov, box_bearings(cue.camera, box, float(np.linalg.norm(xy))),
+                                                  *lidar)
                 if refined:
                     box = cue.box(xy, c.box_radius, 0.0, h)
                     if box is None:
