@@ -5,14 +5,17 @@ forced onto the track nearest the true target (privileged), or the expert at ano
                                                   [--set proposer.follow_distance=1.6] [--split val]
     taskset -c 0 python benchmarks/lock_ceiling.py --expert-follow-distance 1.6 --suite at --episodes 40
     taskset -c 0 python benchmarks/lock_ceiling.py --policy learned --suite at --episodes 40 --trace
+    taskset -c 0 python benchmarks/lock_ceiling.py --policy learned --suite at --episodes 40 --truth-lock --ending
 
-Runs the first ``--episodes`` episodes of the split in this process (one torch thread) and prints SR / TR
-/ CR and how the failures ended. With ``--truth-lock``, after each memory update the lock moves to the live
+Runs ``--episodes`` episodes of the split from ``--start`` (default 0) in this process (one torch thread)
+and prints SR / TR / CR and how the failures ended. With ``--truth-lock``, after each memory update the lock moves to the live
 track (seen within the last 40 steps) nearest the true target when one lies within 0.6 m of it; otherwise
 the memory's own choice stands. Everything else (perception, proposer, safety filter) runs unchanged. In
 duel-competitive the opponent is the ``--policy`` preset as shipped (``--set`` changes the tracker alone).
 With ``--trace`` the lock is only watched: each failed episode prints where its lock first left the
-true target (:func:`first_slip`) and how.
+true target (:func:`first_slip`) and how. With ``--ending`` each failed episode that ended with the target
+stopped prints where the robot stood then (:func:`ending`): the success band asks for 1-3 m with the target
+in the front camera's view.
 """
 
 from __future__ import annotations
@@ -40,6 +43,8 @@ SLIP_ERROR = 1.0
 """Distance (m) between the locked track and the true target above which the lock counts as off target."""
 SLIP_STEPS = 5
 """Consecutive off-target steps that make a slip."""
+SIGHT_REACH = 0.35
+"""Distance (m) from the straight line robot -> target within which another person counts as in the way."""
 
 
 class TruthLock:
@@ -135,6 +140,28 @@ def first_slip(trace: list[LockStep]) -> str | None:
     return f"step {start}: {lock}; {target}"
 
 
+def people_in_the_way(robot: np.ndarray, target: np.ndarray, others: np.ndarray, reach: float = SIGHT_REACH) -> int:
+    """How many of ``others`` (N, 2) stand between ``robot`` and ``target`` (2,), within ``reach`` (m) of the
+    straight line joining them (world frame, m)."""
+    others = np.asarray(others, float).reshape(-1, 2)
+    segment = np.asarray(target, float) - np.asarray(robot, float)
+    along = (others - robot) @ segment / max(float(segment @ segment), 1e-12)
+    beside = np.linalg.norm(others - (robot + along[:, None] * segment), axis=1)
+    return int(np.sum((along > 0.0) & (along < 1.0) & (beside < reach)))
+
+
+def ending(env: TrackEnv) -> str:
+    """Where the tracker stands at the simulator's current (last) step: distance to the target (m), the
+    target's bearing off the robot's heading (deg) and how many other people are in the way."""
+    sim = env.sim
+    pose, target = sim.robots["tracker"].pose, sim.target.position
+    offset = target - pose[:2]
+    bearing = float(np.degrees(np.arctan2(offset[1], offset[0]) - pose[2]))
+    others = np.array([w.position for w in sim.walkers if w is not sim.target]).reshape(-1, 2)
+    return (f"{float(np.hypot(*offset)):.2f} m from the target, {(bearing + 180.0) % 360.0 - 180.0:+.0f} deg off "
+            f"the heading, {people_in_the_way(pose[:2], target, others)} people in the way")
+
+
 def run_pipeline(args: argparse.Namespace) -> list[dict]:
     # in duel-competitive the opponent is the preset as shipped: --set changes the tracker alone
     env = make_env(BenchConfig(suite=args.suite, split=args.split, policy=args.policy, opponent_policy=args.policy))
@@ -142,11 +169,13 @@ def run_pipeline(args: argparse.Namespace) -> list[dict]:
     watch = args.truth_lock or args.trace
     driver = TruthLock(policy, env, force=args.truth_lock) if watch else policy
     records = []
-    for index in range(args.episodes):
+    for index in range(args.start, args.start + args.episodes):
         records.append(run_episode(env, driver, index))
         if args.trace and not records[-1]["success"]:
             slip = first_slip(driver.trace) or "the lock stayed on target"
             print(f"episode {index} ({records[-1]['end_reason']}): {slip}")
+        if args.ending and not records[-1]["success"] and records[-1]["end_reason"] == "target_stopped":
+            print(f"episode {index} ended with the target stopped: {ending(env)}")
     env.close()
     return records
 
@@ -154,7 +183,7 @@ def run_pipeline(args: argparse.Namespace) -> list[dict]:
 def run_expert(args: argparse.Namespace) -> list[dict]:
     env = TrackEnv(suite=args.suite, split=args.split, sensors="none")
     expert = Expert(env.sim, config=ExpertConfig(follow_distance=args.expert_follow_distance))
-    records = [run_episode(env, expert, index) for index in range(args.episodes)]
+    records = [run_episode(env, expert, index) for index in range(args.start, args.start + args.episodes)]
     env.close()
     return records
 
@@ -165,17 +194,20 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--suite", default="at")
     parser.add_argument("--split", default="val")
     parser.add_argument("--episodes", type=int, default=40)
+    parser.add_argument("--start", type=int, default=0, help="index of the first episode run")
     parser.add_argument("--set", action="append", default=[], help="stage override, e.g. proposer=pursuit")
     parser.add_argument("--truth-lock", action="store_true", help="force the lock onto the true target's track")
     parser.add_argument("--trace", action="store_true", help="print where each failed episode's lock left the target")
+    parser.add_argument("--ending", action="store_true",
+                        help="print where the robot stood in each failed episode that ended with the target stopped")
     parser.add_argument("--expert-follow-distance", type=float, default=None,
                         help="run the privileged expert at this distance (m) instead of a pipeline")
     args = parser.parse_args(argv)
-    if args.episodes < 1:
-        parser.error(f"--episodes must be at least 1, got {args.episodes}")
+    if args.episodes < 1 or args.start < 0:
+        parser.error(f"--episodes must be at least 1 and --start at least 0, got {args.episodes} and {args.start}")
     expert = args.expert_follow_distance is not None
-    if expert and (args.trace or args.truth_lock):
-        parser.error("--trace and --truth-lock watch a pipeline's memory; the expert has none")
+    if expert and (args.trace or args.truth_lock or args.ending):
+        parser.error("--trace, --truth-lock and --ending watch a pipeline; use them without --expert-follow-distance")
     torch.set_num_threads(1)
     records = run_expert(args) if expert else run_pipeline(args)
     following = sum(r["following_steps"] for r in records)

@@ -4,6 +4,8 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import numpy as np
+
 spec = importlib.util.spec_from_file_location("lock_ceiling",
                                               Path(__file__).parents[1] / "benchmarks" / "lock_ceiling.py")
 lock_ceiling = importlib.util.module_from_spec(spec)
@@ -36,3 +38,11 @@ def test_a_lock_fed_by_someone_else_and_a_missing_lock_are_named():
     empty = [LockStep(lock=None, error=float("nan"), lock_unseen=None, target_track=5, target_unseen=2,
                       target_age=12)] * 6
     assert first_slip(empty) == "step 0: no lock; target on track 5 (12 steps old, 2 unmatched)"
+
+
+def test_people_in_the_way_are_those_beside_the_line_between_robot_and_target():
+    robot, target = np.array([0.0, 0.0]), np.array([2.0, 0.0])
+    others = np.array([[1.0, 0.2], [1.0, 0.5], [2.3, 0.0], [-0.2, 0.1], [1.9, -0.3]])
+    # in the way / too far beside the line / behind the target / behind the robot / in the way
+    assert lock_ceiling.people_in_the_way(robot, target, others) == 2
+    assert lock_ceiling.people_in_the_way(robot, target, np.zeros((0, 2))) == 0
