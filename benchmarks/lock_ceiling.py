@@ -10,8 +10,9 @@ forced onto the track nearest the true target (privileged), or the expert at ano
 Runs ``--episodes`` episodes of the split from ``--start`` (default 0) in this process (one torch thread)
 and prints SR / TR / CR and how the failures ended. With ``--truth-lock``, after each memory update the
 lock moves to the live track (seen within the last 40 steps) nearest the true target when one lies within
-0.6 m of it; otherwise the memory's own choice stands. Everything else (perception, proposer, safety filter) runs unchanged. In
-duel-competitive the opponent is the ``--policy`` preset as shipped (``--set`` changes the tracker alone).
+0.6 m of it; otherwise the memory's own choice stands. Everything else (perception, proposer, safety
+filter) runs unchanged. In duel-competitive the opponent is the ``--policy`` preset as shipped (``--set``
+changes the tracker alone).
 With ``--trace`` the lock is only watched: each failed episode prints where its lock first left the
 true target (:func:`first_slip`) and how. With ``--ending`` each failed episode that ended with the target
 stopped prints where the robot stood then (:func:`ending`): the success band asks for 1-3 m with the target
