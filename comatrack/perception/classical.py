@@ -306,9 +306,9 @@ class ClassicalDetector:
                 skin = cue.skin_fraction(head) - max(sides, torso)
                 if skin < c.skin_threshold:
                     continue
-                cov = np.eye(2) * (0.1 * float(np.linalg.norm(xy))) ** 2
-                xy, cov, refined = refiner.refine(xy, cov, box_bearings(cue.camera, box, float(np.linalg.norm(xy))),
-                                                  *lidar)
+                distance = float(np.linalg.norm(xy))
+                cov = np.eye(2) * (0.1 * distance) ** 2
+                xy, cov, refined = refiner.refine(xy, cov, box_bearings(cue.camera, box, distance), *lidar)
                 if refined:
                     box = cue.box(xy, c.box_radius, 0.0, h)
                     if box is None:

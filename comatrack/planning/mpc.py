@@ -903,8 +903,8 @@ class MPCSafetyFilter:
             best = self._sqp(call, brake_velocities(call.v0, cfg.horizon, cfg.dt, cfg.max_accel), steps, centres,
                              radii, info)
             info["restart"] = {k: first[k] for k in ("iterations", "status", "reason") if k in first}
-        obstructed = best is None or best.correction > cfg.detour_correction
-        if cfg.detour_correction > 0 and discs[0] is not None and obstructed:
+        if cfg.detour_correction > 0 and discs[0] is not None and (
+                best is None or best.correction > cfg.detour_correction):
             best = self._detour(call, w, discs[0], best, steps, centres, radii, info)
         if best is not None:
             info.pop("reason", None)

@@ -350,6 +350,8 @@ def _run(config: BenchConfig, out: Path, progress: bool) -> dict[str, Any]:
 RECORDED_VERSIONS = ("comatrack", "numpy", "scipy", "torch", "opencv-python-headless", "filterpy", "casadi", "osqp",
                      "pybullet", "gymnasium")
 """Packages whose versions ``summary.json`` records."""
+
+
 def _cpu_model() -> str:
     try:
         with open("/proc/cpuinfo") as handle:
