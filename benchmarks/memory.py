@@ -12,7 +12,9 @@ for other detectors, from the segmentation pixels under each detection's box, so
 not change who was detected; ``--radius R`` relabels by floor position within R m instead), replays the
 episodes through ``kalman`` and ``none`` and prints the fraction of steps on the true target (and the
 strict fraction, where a coasting lock counts only while the target is undetected), identity switches per
-episode and belief position error. E.g. ``python benchmarks/memory.py --sim at --detector oracle
+episode and belief position error; ``--slips`` counts the steps where ``kalman``'s lock leaves the target,
+by how (moved to another track, or its track took a look-alike while the target was unseen or detected
+elsewhere). E.g. ``python benchmarks/memory.py --sim at --detector oracle
 --episodes 20 --cache /tmp/at_oracle.npz`` (10-25 s an episode with the oracle on one core; with ``--cache`` the
 recording is saved, and replayed in seconds on the next run). This script joins sim and stages; the memory
 package itself never imports sim.
@@ -117,6 +119,26 @@ def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_st
     return out
 
 
+def print_slips(episodes, per_episode: bool) -> None:
+    """Where ``kalman``'s lock leaves the true target on each episode, counted by kind (:func:`slips`)."""
+    from collections import Counter
+
+    from comatrack.memory.evaluation import SLIP_KINDS, evaluate, run_memory, slips
+
+    memory = build("memory", "kalman")
+    counts: Counter[str] = Counter()
+    for k, ep in enumerate(episodes):
+        outputs = run_memory(memory, ep)
+        found = slips(ep, outputs, evaluate(ep, outputs))
+        counts.update(s.kind for s in found)
+        if per_episode:
+            for s in found:
+                print(f"    episode {k:3d} step {s.step:3d}: {s.kind} (took {s.taken}; the step before: "
+                      f"{s.steps_unseen} steps unseen, belief {s.belief_error:.2f} m off)")
+    print("  kalman slips: " + ", ".join(f"{kind} {counts[kind]}" for kind in SLIP_KINDS)
+          + f" ({sum(counts.values())} in {len(episodes)} episodes)")
+
+
 def sim_identity(args: argparse.Namespace) -> None:
     from comatrack.memory.evaluation import evaluate_memory, load_episodes, relabel, save_episodes
 
@@ -144,6 +166,8 @@ def sim_identity(args: argparse.Namespace) -> None:
             for k, m in enumerate(per):
                 print(f"    episode {k:3d}: steps={m.steps:4d}  correct={m.correct_fraction:6.1%}  "
                       f"switches={m.id_switches:3d}  pos_err={m.position_error:5.2f} m")
+    if args.slips:
+        print_slips(episodes, args.per_episode)
 
 
 def main() -> None:
@@ -163,6 +187,8 @@ def main() -> None:
     parser.add_argument("--radius", type=float, default=None, help="relabel non-oracle detections to true people "
                         "within this radius (m) (default: the recording's 0.6 m)")
     parser.add_argument("--per-episode", action="store_true", help="print each episode's --sim metrics")
+    parser.add_argument("--slips", action="store_true", help="count where kalman's lock leaves the target in --sim "
+                        "episodes, by kind (with --per-episode, each one)")
     args = parser.parse_args()
     if args.sim:
         import torch

@@ -7,8 +7,8 @@ import pytest
 
 from comatrack.contract import Detection, MemoryOutput, TargetBelief
 from comatrack.memory import KalmanMemory, NoneMemory
-from comatrack.memory.evaluation import (Episode, EpisodeRecorder, evaluate, evaluate_memory, label_detections,
-                                         summarize)
+from comatrack.memory.evaluation import (SLIP_KINDS, Episode, EpisodeRecorder, evaluate, evaluate_memory,
+                                         label_detections, slips, summarize)
 from comatrack.memory.synthetic import Noise, tracking_episode
 
 
@@ -56,6 +56,23 @@ def test_metrics_on_hand_built_outputs() -> None:
     assert m.lock_fraction == pytest.approx(0.9)
     expected = np.mean([0.1] * 5 + [0.2] * 2 + [2.0] * 2)
     assert m.position_error == pytest.approx(expected)
+
+
+def test_slips_say_how_the_lock_left_the_target() -> None:
+    episode, outputs = hand_episode()
+    found = slips(episode, outputs, evaluate(episode, outputs))
+    assert [(s.step, s.kind, s.taken, s.steps_unseen) for s in found] == [(7, SLIP_KINDS[0], 1, 1)]
+    assert found[0].belief_error == pytest.approx(0.2)
+    # the same track takes the other person: while the target is hidden (step 5), or detected (step 7)
+    other = [d for d in episode.detections[5] if d.extra["gt_id"] == 1][0]
+    hidden = outputs[:5] + [belief(other, (3.0, 2.0), 7)] + outputs[6:]
+    assert [(s.step, s.kind) for s in slips(episode, hidden, evaluate(episode, hidden))] == [(5, SLIP_KINDS[1])]
+    seen = outputs[:7] + [belief(episode.detections[7][1], (3.0, 2.0), 7)] + outputs[8:]
+    assert [(s.step, s.kind) for s in slips(episode, seen, evaluate(episode, seen))] == [(7, SLIP_KINDS[2])]
+    # a belief that stays on the target slips nowhere
+    kept = [belief(d[0], (3.0, 0.0), 7) if d[0].extra["gt_id"] == 0 else belief(None, (3.0, 0.0), 7)
+            for d in episode.detections]
+    assert slips(episode, kept, evaluate(episode, kept)) == []
 
 
 def test_clear_mot_continuity_keeps_identity_at_a_shared_spot() -> None:

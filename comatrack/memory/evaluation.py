@@ -11,6 +11,8 @@ an episode through a memory; :func:`evaluate` scores the outputs:
 * ``id_switches``: changes of the selected ground-truth identity between steps where it is known;
 * ``position_error``: mean |belief position - true position| (m) over steps with both.
 
+:func:`slips` lists where the selected identity left the true target, and how (:class:`Slip`).
+
 On simulator episodes, record each step with :class:`EpisodeRecorder` (identities from the oracle
 detector's ``extra["seg_id"]``, or by position from the privileged people poses for other detectors) and
 either replay the episode through memories (:func:`evaluate_memory`) or score recorded outputs
@@ -19,6 +21,7 @@ either replay the episode through memories (:func:`evaluate_memory`) or score re
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import Any, Hashable, Iterable, Mapping, Sequence
 
@@ -317,6 +320,51 @@ def evaluate(episode: Episode, outputs: Sequence[MemoryOutput], keep_radius: flo
         selected=tuple(selected),
         strict_fraction=strict / steps if steps else float("nan"),
     )
+
+
+SLIP_KINDS: tuple[str, ...] = ("moved to another track", "took a look-alike, target unseen",
+                               "took a look-alike, target detected")
+"""How a lock leaves the target (see :func:`slips`)."""
+
+
+@dataclass(frozen=True)
+class Slip:
+    """A step at which the selected identity left the true target (it was the target the step before)."""
+
+    step: int
+    kind: str
+    """One of :data:`SLIP_KINDS`: the belief's track changed; or the same track took someone else's
+    detection while the target went undetected that step, or while it was detected elsewhere."""
+    taken: Any
+    """Ground-truth id selected at ``step``."""
+    steps_unseen: int
+    """The locked track's steps since last seen, the step before."""
+    belief_error: float
+    """|belief - true target| (m) the step before (NaN where unknown)."""
+
+
+def slips(episode: Episode, outputs: Sequence[MemoryOutput], metrics: EpisodeMetrics) -> list[Slip]:
+    """Every step at which ``metrics.selected`` (from :func:`evaluate` on these outputs) leaves the true
+    target for another person, classified by how the memory got there."""
+    out: list[Slip] = []
+    sel = metrics.selected
+    for t in range(1, len(sel)):
+        if sel[t - 1] != episode.target_id or sel[t] in (episode.target_id, None):
+            continue
+        before, now = outputs[t - 1].target, outputs[t].target
+        if before is None or now is None:
+            continue
+        if now.track_id != before.track_id:
+            kind = SLIP_KINDS[0]
+        elif any(d.extra.get("gt_id") == episode.target_id for d in episode.detections[t]):
+            kind = SLIP_KINDS[2]
+        else:
+            kind = SLIP_KINDS[1]
+        error = math.nan
+        if episode.target_xy is not None:
+            error = float(np.linalg.norm(before.position - np.asarray(episode.target_xy[t - 1], dtype=float)))
+        out.append(Slip(t, kind, sel[t], int(before.steps_since_seen), error))
+    return out
 
 
 def summarize(metrics: Iterable[EpisodeMetrics]) -> Summary:

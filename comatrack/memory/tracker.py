@@ -164,7 +164,9 @@ class MultiObjectTracker:
         spot, or one hiding the other), mapped to this step's cost of the contested detection. They coast
         instead of committing and add that cost to their ``hold_cost`` until the accumulated evidence
         separates them by ``ambiguity_d2`` or ``ambiguity_hold`` steps pass, so a crossing does not hand
-        one's detections to the other."""
+        one's detections to the other. ``hold_cost`` is a per-row constant, so it weighs where a track
+        without a detection of its own contests another's; for two held tracks that each have one it
+        cancels in the swap gap, and they stay held until this step's costs alone separate them."""
         cfg = self.cfg
         if cfg.ambiguity_hold == 0 or len(confirmed) < 2:
             return {}
