@@ -77,6 +77,22 @@ def test_collect_labels_with_the_expert_at_the_asked_distance(dataset, tmp_path)
                             expert_follow_distance=0.5, quiet=True))
 
 
+def test_collect_leaves_out_steps_whose_belief_is_off_the_target(dataset, tmp_path):
+    out, manifest = dataset
+    assert manifest["off_target"] == 0  # off by default
+    loose = collect(CollectArgs(out=str(tmp_path / "loose"), suite="stt", split="train", episodes=1, max_steps=12,
+                                max_belief_error=5.0, quiet=True))
+    assert loose["samples"] == manifest["samples"] and loose["off_target"] == 0
+    assert np.array_equal(load_dataset(tmp_path / "loose")[0], load_dataset(out)[0])
+    # no floor point is within a micrometre of the truth: every step with a belief is left out
+    strict = collect(CollectArgs(out=str(tmp_path / "strict"), suite="stt", split="train", episodes=1, max_steps=12,
+                                 max_belief_error=1e-6, quiet=True))
+    assert strict["samples"] == 0 and strict["off_target"] == manifest["samples"]
+    with pytest.raises(ValueError, match="max_belief_error"):
+        collect(CollectArgs(out=str(tmp_path / "bad"), suite="stt", episodes=1, max_steps=2, max_belief_error=-1.0,
+                            quiet=True))
+
+
 def test_label_experts_groups_the_suites_of_each_labelling_expert():
     near, far = {"follow_distance": 1.6}, {"follow_distance": 2.25}
     manifests = [{"suites": ["stt"]}, {"expert": near, "suites": ["dt"]}, {"expert": far, "suites": ["duel-static"]},

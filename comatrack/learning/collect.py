@@ -14,7 +14,10 @@ Each control step of an episode:
 
 Steps without a target belief (empty memory window), with a safe stop (bad sensor data) or whose input
 cannot be encoded are **skipped** (not recorded): the flow proposer returns the stand-still plan there and
-never samples, so they carry no training signal. Their count is in the manifest (``skipped``).
+never samples, so they carry no training signal. Their count is in the manifest (``skipped``). With
+``--max-belief-error M`` a step whose target belief lies more than M m from the true target is left out
+too (``off_target`` in the manifest): the memory is locked on someone else there, and the expert's label,
+which goes after the true target, cannot be told from the condition.
 
 Output: ``DIR/shard_00000.npz`` ... (``np.savez``: ``conditions`` (N, D) float32, ``waypoints`` (N, 5, 3)
 float32, ``episode`` (N,) int32, ``step`` (N,) int32, ``policy_drove`` (N,) bool; all plain arrays, load
@@ -85,6 +88,8 @@ class CollectArgs:
     """label with the expert's ``view_goals`` (see :class:`~comatrack.sim.expert.ExpertConfig`)"""
     expert_follow_distance: float = 2.25
     """metres behind the target the labelling expert stands (the benchmark's expert: 2.25)"""
+    max_belief_error: float = 0.0
+    """leave out steps whose target belief is farther than this (m) from the true target (0: keep all)"""
     max_steps: int = 0
     """cap on steps per episode (0: the episode's own cap)"""
     shard_size: int = 4096
@@ -172,6 +177,8 @@ def collect(args: CollectArgs) -> dict[str, Any]:
         raise ValueError(f"episodes={args.episodes} must be at least 1")
     if not 0.0 <= args.beta <= 1.0:
         raise ValueError(f"beta={args.beta} must lie in [0, 1]")
+    if not args.max_belief_error >= 0.0:
+        raise ValueError(f"max_belief_error={args.max_belief_error} must be >= 0 (0: keep every step)")
     labels = ExpertConfig(follow_distance=args.expert_follow_distance, view_goals=args.expert_view_goals)
     import torch
 
@@ -181,7 +188,7 @@ def collect(args: CollectArgs) -> dict[str, Any]:
     condition = ConditionConfig()
     policy, recorder = _collection_policy(args)
     writer = _ShardWriter(out, args.shard_size)
-    counts = {"steps": 0, "skipped": 0, "policy_steps": 0}
+    counts = {"steps": 0, "skipped": 0, "off_target": 0, "policy_steps": 0}
     jobs = [(suite, k, episode) for suite in suites
             for k, episode in enumerate(_episodes(suite, args.split, args.episodes, args.seed))]
     progress = None
@@ -194,7 +201,7 @@ def collect(args: CollectArgs) -> dict[str, Any]:
         if suite not in envs:
             envs[suite] = TrackEnv(suite=suite, split=args.split, episodes=[episode], sensors="all")
         env = envs[suite]
-        obs, _ = env.reset(options={"episode": episode})
+        obs, info = env.reset(options={"episode": episode})
         expert = env.expert(config=labels)
         coin = np.random.default_rng([int(args.seed), 0xDA66, job])
         policy.reset(episode.instruction)
@@ -217,10 +224,12 @@ def collect(args: CollectArgs) -> dict[str, Any]:
                     vector = None
             if vector is None:
                 counts["skipped"] += 1
+            elif args.max_belief_error and _belief_error(inputs, info) > args.max_belief_error:
+                counts["off_target"] += 1
             else:
                 writer.add(conditions=vector, waypoints=np.asarray(label.waypoints, dtype=np.float32),
                            episode=job, step=step, policy_drove=drove)
-            obs, _, terminated, truncated, _ = env.step(np.clip(np.asarray(action, dtype=float), -1.0, 1.0))
+            obs, _, terminated, truncated, info = env.step(np.clip(np.asarray(action, dtype=float), -1.0, 1.0))
             if terminated or truncated:
                 break
         if progress is not None:
@@ -242,6 +251,14 @@ def collect(args: CollectArgs) -> dict[str, Any]:
     tmp.write_text(json.dumps(manifest, indent=2) + "\n")
     os.replace(tmp, out / MANIFEST)
     return manifest
+
+
+def _belief_error(inputs: ProposerInput, info: dict[str, Any]) -> float:
+    """Distance (m) between the latest target belief and the true target (the env's privileged info)."""
+    from comatrack.geometry import world_to_body
+
+    truth = world_to_body(np.asarray(info["target_pose"], dtype=float)[:2], info["robot_pose"])
+    return float(np.linalg.norm(np.asarray(inputs.window[-1].position, dtype=float) - truth))
 
 
 def load_dataset(folder: str | Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
@@ -304,6 +321,8 @@ _DOCS = {"out": "folder for the shards and the manifest", "suite": "suite(s), co
          "perception": "preset/config whose perception and memory build the conditions",
          "dagger_policy": "policy that drives with probability --beta (expert labels)",
          "beta": "DAgger probability per step", "max_steps": "cap on steps per episode (0: none)",
+         "max_belief_error": "leave out steps whose target belief is farther than this (m) from the true "
+                             "target (0: keep all)",
          "expert_view_goals": "label with the expert that keeps people out of its line of sight",
          "expert_follow_distance": "metres behind the target the labelling expert stands",
          "shard_size": "samples per shard", "threads": "torch CPU threads", "quiet": "no progress bar"}
@@ -317,7 +336,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"comatrack collect: error: {error}")
         return 2
     print(f"wrote {manifest['samples']} samples in {len(manifest['shards'])} shard(s) to {args.out} "
-          f"({manifest['skipped']} of {manifest['steps']} steps skipped: no target belief)")
+          f"({manifest['skipped']} of {manifest['steps']} steps skipped: no target belief"
+          + (f"; {manifest['off_target']} left out: belief off the target)" if args.max_belief_error else ")"))
     return 0
 
 
