@@ -13,8 +13,8 @@ not change who was detected; ``--radius R`` relabels by floor position within R 
 episodes through ``kalman`` and ``none`` and prints the fraction of steps on the true target (and the
 strict fraction, where a coasting lock counts only while the target is undetected), identity switches per
 episode and belief position error; ``--slips`` counts the steps where ``kalman``'s lock leaves the target,
-by how (moved to another track, or its track took a look-alike while the target was unseen or detected
-elsewhere). E.g. ``python benchmarks/memory.py --sim at --detector oracle
+by how (moved to another track, or its track took someone else's detection while the target was unseen
+or detected elsewhere). E.g. ``python benchmarks/memory.py --sim at --detector oracle
 --episodes 20 --cache /tmp/at_oracle.npz`` (10-25 s an episode with the oracle on one core; with ``--cache`` the
 recording is saved, and replayed in seconds on the next run). This script joins sim and stages; the memory
 package itself never imports sim.

@@ -322,8 +322,8 @@ def evaluate(episode: Episode, outputs: Sequence[MemoryOutput], keep_radius: flo
     )
 
 
-SLIP_KINDS: tuple[str, ...] = ("moved to another track", "took a look-alike, target unseen",
-                               "took a look-alike, target detected")
+SLIP_KINDS: tuple[str, ...] = ("moved to another track", "took another's detection, target unseen",
+                               "took another's detection, target detected")
 """How a lock leaves the target (see :func:`slips`)."""
 
 
