@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from comatrack.contract import MAX_SPEED, CertifiedPlan, ProposerInput, RobotState, TargetBelief, WaypointProposer
+from comatrack.contract import (MAX_SPEED, CertifiedPlan, OpponentBelief, ProposerInput, RobotState, TargetBelief,
+                                WaypointProposer)
 from comatrack.planning.condition import ConditionConfig, condition_dim
 from comatrack.planning.controller import VelocityController, VelocityControllerConfig
 from comatrack.planning.flow_model import FlowModelConfig, FlowWaypointModel
@@ -40,12 +41,28 @@ def test_pursuit_closes_in_with_limited_speed_and_faces_the_target() -> None:
 
 
 def test_pursuit_holds_the_follow_distance_and_backs_off() -> None:
-    proposer = PursuitProposer()
-    at_distance = proposer.propose(make([belief(2.25, 0.0)]))
+    proposer = PursuitProposer(opponent_watch=0)
+    at_distance = proposer.propose(make([belief(1.6, 0.0)]))
     assert np.allclose(at_distance, 0.0, atol=1e-9)
     too_close = proposer.propose(make([belief(1.0, 0.0)]))
-    assert np.all(np.diff(np.concatenate([[0.0], too_close[:, 0]])) < 0)  # reversing, still facing it
-    assert np.allclose(too_close[:, 2], 0.0)
+    steps = np.diff(np.concatenate([[0.0], too_close[:, 0]]))
+    assert steps[0] < 0 and np.all(steps <= 1e-9)  # reversing, still facing it, ...
+    assert np.allclose(too_close[:, 2], 0.0) and too_close[-1, 0] == pytest.approx(1.0 - 1.6)  # ... back to 1.6 m
+
+
+def test_pursuit_keeps_the_opponent_distance_while_watching_and_once_an_opponent_is_seen() -> None:
+    opponent = OpponentBelief(np.array([1.0, 1.0]), np.zeros(2), np.eye(4) * 0.01, True, 0)
+    alone = make([belief(2.25, 0.0)])
+    duel = ProposerInput(alone.window, opponent, alone.lidar, alone.lidar_angles, alone.lidar_max_range)
+    proposer = PursuitProposer(opponent_watch=2)
+    # the first two steps: 2.25 m (an opponent may yet show up), then 1.6 m alone
+    assert [proposer.distance(alone) for _ in range(3)] == [2.25, 2.25, 1.6]
+    assert proposer.propose(alone)[-1, 0] > 0.3  # closes in to 1.6 m
+    assert np.allclose(proposer.propose(duel), 0.0, atol=1e-9)  # 2.25 m with an opponent about ...
+    assert np.allclose(proposer.propose(alone), 0.0, atol=1e-9)  # ... and after it went out of view
+    proposer.reset()
+    assert [proposer.distance(alone) for _ in range(3)] == [2.25, 2.25, 1.6]
+    assert PursuitProposer(opponent_follow_distance=None).distance(duel) == 1.6
 
 
 def test_pursuit_turns_toward_a_target_on_the_left_with_limited_rate() -> None:
@@ -123,6 +140,9 @@ def test_pursuit_heads_for_a_view_past_the_wall_that_hides_the_target() -> None:
     goal = plan[-1, :2]
     assert not segments_blocked(np.zeros((1, 2)), goal[None], walls, 0.35)[0]  # the path there is clear
     assert not segments_blocked(goal[None], np.array([[2.05, 0.0]]), walls)[0]  # and sees the target
+    # a viewpoint on the ring nearest the distance kept is preferred: 3 m out when 3 m is kept
+    far = PursuitProposer(follow_distance=3.0, opponent_watch=0).propose(inputs)[-1, :2]
+    assert np.linalg.norm(far - goal) > 0.5 and far[0] < goal[0]
 
 
 def test_pursuit_with_a_clear_view_ignores_the_walls() -> None:
@@ -179,6 +199,7 @@ def test_ibvs_without_box_turns_to_the_belief_or_stands_still() -> None:
 
 @pytest.mark.parametrize("factory,field,value", [
     (PursuitConfig, "max_speed", 0.0), (PursuitConfig, "horizon", 0), (PursuitConfig, "follow_distance", -1.0),
+    (PursuitConfig, "opponent_follow_distance", -1.0), (PursuitConfig, "opponent_watch", -1),
     (PursuitConfig, "sight_radii", ()), (PursuitConfig, "sight_radii", (1.0, -2.0)), (PursuitConfig, "sight_bearings", 0),
     (PursuitConfig, "path_clearance", -0.1),
     (IBVSConfig, "desired_height", 1.5), (IBVSConfig, "gain_yaw", -1.0), (IBVSConfig, "image_size", (0, 480)),

@@ -44,8 +44,10 @@ class FlowProposerConfig:
     plan to a viewpoint (:meth:`~comatrack.planning.pursuit.PursuitProposer.sight_plan`) instead of a flow
     sample; with a clear view the plan is the flow's. :meth:`FlowProposer.propose_stochastic` never
     defers (GRPO trains the flow alone)."""
-    sight: PursuitConfig = field(default_factory=PursuitConfig)
-    """The pursuit parameters used with ``seek_sight``."""
+    sight: PursuitConfig = field(default_factory=lambda: PursuitConfig(follow_distance=2.25,
+                                                                       opponent_follow_distance=None))
+    """The pursuit parameters used with ``seek_sight`` (viewpoints ranked by closeness to 2.25 m, the
+    distance the shipped checkpoint was tuned with)."""
 
     def __post_init__(self) -> None:
         _checks.positive_int("n_steps", self.n_steps)

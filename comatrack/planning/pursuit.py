@@ -21,8 +21,18 @@ from comatrack.registry import make_config, register
 class PursuitConfig:
     """Parameters of the pursuit proposer (m, s, rad)."""
 
-    follow_distance: float = 2.25
-    """Distance kept behind the target along the line of sight (m); EVT-Bench's safe zone is 1-3 m."""
+    follow_distance: float = 1.6
+    """Distance kept behind the target along the line of sight (m) while no opponent robot has been seen;
+    EVT-Bench's safe zone is 1-3 m. Nearer, a look-alike steps between robot and target less often (the
+    flow proposer's single-robot labels use 1.6 m too)."""
+    opponent_follow_distance: float | None = 2.25
+    """Distance kept (m) once the input has carried an opponent belief in this episode (until ``reset``),
+    and over the first ``opponent_watch`` steps: the benchmark expert's 2.25 m, which leaves room for the
+    other robot; ``None``: ``follow_distance`` throughout."""
+    opponent_watch: int = 10
+    """Steps at an episode's start during which ``opponent_follow_distance`` is kept although no opponent
+    has been seen yet: the cameras' first look around (the memory confirms a robot after a few
+    detections)."""
     max_speed: float = 1.5
     """Largest planar speed of the plan (m/s)."""
     max_yaw_rate: float = 2.0
@@ -52,6 +62,10 @@ class PursuitConfig:
 
     def __post_init__(self) -> None:
         _checks.non_negative("follow_distance", self.follow_distance)
+        if self.opponent_follow_distance is not None:
+            _checks.non_negative("opponent_follow_distance", self.opponent_follow_distance)
+        if not isinstance(self.opponent_watch, int) or self.opponent_watch < 0:
+            raise ValueError(f"opponent_watch must be an int >= 0, got {self.opponent_watch!r}")
         _checks.positive_int("sight_bearings", self.sight_bearings)
         if not self.sight_radii or not all(isinstance(r, (int, float)) and r > 0 for r in self.sight_radii):
             raise ValueError(f"sight_radii must be distances > 0, got {self.sight_radii!r}")
@@ -74,7 +88,7 @@ def latest_usable(window: tuple[TargetBelief, ...]) -> TargetBelief | None:
 
 @register("proposer", "pursuit")
 class PursuitProposer:
-    """Waypoint ``k``: step toward the point ``follow_distance`` short of the predicted target on the line
+    """Waypoint ``k``: step toward the point :meth:`distance` short of the predicted target on the line
     from the previous waypoint, at most ``max_speed * dt`` per step, heading turned toward the target at
     most ``max_yaw_rate * dt`` per step. With ``seek_sight``, while lidar walls hide the target (predicted
     ``H * dt`` ahead) the waypoints step toward the nearest viewpoint instead (still turning toward the
@@ -82,29 +96,50 @@ class PursuitProposer:
 
     def __init__(self, config: PursuitConfig | None = None, **overrides: Any) -> None:
         self.config = make_config(PursuitConfig, config, overrides)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start an episode: no step seen, no opponent seen."""
+        self.steps = 0
+        self.opponent_seen = False
+
+    def distance(self, inputs: ProposerInput) -> float:
+        """Count one step of ``inputs`` and return the distance (m) to keep behind the target:
+        ``opponent_follow_distance`` over the first ``opponent_watch`` steps and from the first input with
+        an opponent belief on, else ``follow_distance``. :meth:`propose` and :meth:`sight_plan` call it:
+        call one of them once per step."""
+        cfg = self.config
+        self.steps += 1
+        self.opponent_seen = self.opponent_seen or inputs.opponent is not None
+        if cfg.opponent_follow_distance is not None and (self.opponent_seen or self.steps <= cfg.opponent_watch):
+            return cfg.opponent_follow_distance
+        return cfg.follow_distance
 
     def propose(self, inputs: ProposerInput) -> np.ndarray:
         """Waypoints (H, 3) in the robot frame."""
+        distance = self.distance(inputs)
         belief = latest_usable(inputs.window)
         if belief is None:
             return hold_waypoints(self.config.horizon)
         target, velocity = self._target_motion(belief)
-        viewpoint = self._viewpoint(target, velocity, inputs) if self.config.seek_sight else None
-        return self._plan(target, velocity, viewpoint)
+        viewpoint = self._viewpoint(target, velocity, inputs, distance) if self.config.seek_sight else None
+        return self._plan(target, velocity, viewpoint, distance)
 
     def sight_plan(self, inputs: ProposerInput) -> np.ndarray | None:
         """The plan (H, 3) toward a viewpoint while lidar walls hide the predicted target, or ``None`` when
         the robot sees it (or has no usable belief, or no viewpoint qualifies), whatever ``seek_sight``
         says. Lets other proposers defer to pursuit while the target is hidden."""
+        distance = self.distance(inputs)
         belief = latest_usable(inputs.window)
         if belief is None:
             return None
         target, velocity = self._target_motion(belief)
-        viewpoint = self._viewpoint(target, velocity, inputs)
-        return None if viewpoint is None else self._plan(target, velocity, viewpoint)
+        viewpoint = self._viewpoint(target, velocity, inputs, distance)
+        return None if viewpoint is None else self._plan(target, velocity, viewpoint, distance)
 
-    def _plan(self, target: np.ndarray, velocity: np.ndarray, viewpoint: np.ndarray | None) -> np.ndarray:
-        """Waypoints (H, 3) toward ``follow_distance`` short of the predicted target, or toward ``viewpoint``."""
+    def _plan(self, target: np.ndarray, velocity: np.ndarray, viewpoint: np.ndarray | None,
+              distance: float) -> np.ndarray:
+        """Waypoints (H, 3) toward ``distance`` (m) short of the predicted target, or toward ``viewpoint``."""
         cfg = self.config
         out = np.zeros((cfg.horizon, 3))
         # scalar arithmetic on Python floats: five steps of 2-vectors cost more in numpy calls than in maths
@@ -116,7 +151,7 @@ class PursuitProposer:
             dist = norm2(px - x, py - y)
             if dist > 1e-9:
                 if viewpoint is None:
-                    gx, gy = px - cfg.follow_distance * (px - x) / dist, py - cfg.follow_distance * (py - y) / dist
+                    gx, gy = px - distance * (px - x) / dist, py - distance * (py - y) / dist
                 else:
                     gx, gy = float(viewpoint[0]), float(viewpoint[1])
                 sx, sy = gx - x, gy - y
@@ -135,10 +170,11 @@ class PursuitProposer:
         velocity = np.asarray(belief.velocity, float).reshape(2) if self.config.use_velocity else np.zeros(2)
         return target, velocity
 
-    def _viewpoint(self, position: np.ndarray, velocity: np.ndarray, inputs: ProposerInput) -> np.ndarray | None:
+    def _viewpoint(self, position: np.ndarray, velocity: np.ndarray, inputs: ProposerInput,
+                   follow: float) -> np.ndarray | None:
         """The nearest reachable point (2,) with a clear view of the target predicted ``H * dt`` ahead when
-        the robot has none; ``None`` when the robot sees it, or no candidate qualifies (then the plain
-        pursuit runs)."""
+        the robot has none, preferring rings near ``follow`` (m); ``None`` when the robot sees it, or no
+        candidate qualifies (then the plain pursuit runs)."""
         cfg = self.config
         target = position + velocity * cfg.horizon * cfg.dt
         lidar, angles = np.asarray(inputs.lidar, float).reshape(-1), np.asarray(inputs.lidar_angles, float).reshape(-1)
@@ -161,5 +197,5 @@ class PursuitProposer:
         clear[seen] = ~segments_blocked(np.zeros((len(seen), 2)), candidates[seen], walls, cfg.path_clearance)
         if not np.any(clear):
             return None
-        cost = np.hypot(*candidates.T) + 0.5 * np.abs(radii - cfg.follow_distance)
+        cost = np.hypot(*candidates.T) + 0.5 * np.abs(radii - follow)
         return candidates[np.flatnonzero(clear)[np.argmin(cost[clear])]]
