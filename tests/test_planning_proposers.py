@@ -56,13 +56,13 @@ def test_pursuit_keeps_the_opponent_distance_while_watching_and_once_an_opponent
     duel = ProposerInput(alone.window, opponent, alone.lidar, alone.lidar_angles, alone.lidar_max_range)
     proposer = PursuitProposer(opponent_watch=2)
     # the first two steps: 2.25 m (an opponent may yet show up), then 1.6 m alone
-    assert [proposer.distance(alone) for _ in range(3)] == [2.25, 2.25, 1.6]
+    assert [proposer.advance(alone) for _ in range(3)] == [2.25, 2.25, 1.6]
     assert proposer.propose(alone)[-1, 0] > 0.3  # closes in to 1.6 m
     assert np.allclose(proposer.propose(duel), 0.0, atol=1e-9)  # 2.25 m with an opponent about ...
     assert np.allclose(proposer.propose(alone), 0.0, atol=1e-9)  # ... and after it went out of view
     proposer.reset()
-    assert [proposer.distance(alone) for _ in range(3)] == [2.25, 2.25, 1.6]
-    assert PursuitProposer(opponent_follow_distance=None).distance(duel) == 1.6
+    assert [proposer.advance(alone) for _ in range(3)] == [2.25, 2.25, 1.6]
+    assert PursuitProposer(opponent_follow_distance=None).advance(duel) == 1.6
 
 
 def test_pursuit_turns_toward_a_target_on_the_left_with_limited_rate() -> None:
@@ -200,7 +200,8 @@ def test_ibvs_without_box_turns_to_the_belief_or_stands_still() -> None:
 @pytest.mark.parametrize("factory,field,value", [
     (PursuitConfig, "max_speed", 0.0), (PursuitConfig, "horizon", 0), (PursuitConfig, "follow_distance", -1.0),
     (PursuitConfig, "opponent_follow_distance", -1.0), (PursuitConfig, "opponent_watch", -1),
-    (PursuitConfig, "sight_radii", ()), (PursuitConfig, "sight_radii", (1.0, -2.0)), (PursuitConfig, "sight_bearings", 0),
+    (PursuitConfig, "sight_radii", ()), (PursuitConfig, "sight_radii", (1.0, -2.0)),
+    (PursuitConfig, "sight_bearings", 0),
     (PursuitConfig, "path_clearance", -0.1),
     (IBVSConfig, "desired_height", 1.5), (IBVSConfig, "gain_yaw", -1.0), (IBVSConfig, "image_size", (0, 480)),
     (VelocityControllerConfig, "max_speed", (1.0, 0.0, 1.0)), (VelocityControllerConfig, "control_dt", 0.0),

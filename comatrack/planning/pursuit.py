@@ -88,11 +88,11 @@ def latest_usable(window: tuple[TargetBelief, ...]) -> TargetBelief | None:
 
 @register("proposer", "pursuit")
 class PursuitProposer:
-    """Waypoint ``k``: step toward the point :meth:`distance` short of the predicted target on the line
-    from the previous waypoint, at most ``max_speed * dt`` per step, heading turned toward the target at
-    most ``max_yaw_rate * dt`` per step. With ``seek_sight``, while lidar walls hide the target (predicted
-    ``H * dt`` ahead) the waypoints step toward the nearest viewpoint instead (still turning toward the
-    target). No usable target belief: stand still."""
+    """Waypoint ``k``: step toward the point the distance of :meth:`advance` short of the predicted target
+    on the line from the previous waypoint, at most ``max_speed * dt`` per step, heading turned toward the
+    target at most ``max_yaw_rate * dt`` per step. With ``seek_sight``, while lidar walls hide the target
+    (predicted ``H * dt`` ahead) the waypoints step toward the nearest viewpoint instead (still turning
+    toward the target). No usable target belief: stand still."""
 
     def __init__(self, config: PursuitConfig | None = None, **overrides: Any) -> None:
         self.config = make_config(PursuitConfig, config, overrides)
@@ -103,7 +103,7 @@ class PursuitProposer:
         self.steps = 0
         self.opponent_seen = False
 
-    def distance(self, inputs: ProposerInput) -> float:
+    def advance(self, inputs: ProposerInput) -> float:
         """Count one step of ``inputs`` and return the distance (m) to keep behind the target:
         ``opponent_follow_distance`` over the first ``opponent_watch`` steps and from the first input with
         an opponent belief on, else ``follow_distance``. :meth:`propose` and :meth:`sight_plan` call it:
@@ -117,7 +117,7 @@ class PursuitProposer:
 
     def propose(self, inputs: ProposerInput) -> np.ndarray:
         """Waypoints (H, 3) in the robot frame."""
-        distance = self.distance(inputs)
+        distance = self.advance(inputs)
         belief = latest_usable(inputs.window)
         if belief is None:
             return hold_waypoints(self.config.horizon)
@@ -129,7 +129,7 @@ class PursuitProposer:
         """The plan (H, 3) toward a viewpoint while lidar walls hide the predicted target, or ``None`` when
         the robot sees it (or has no usable belief, or no viewpoint qualifies), whatever ``seek_sight``
         says. Lets other proposers defer to pursuit while the target is hidden."""
-        distance = self.distance(inputs)
+        distance = self.advance(inputs)
         belief = latest_usable(inputs.window)
         if belief is None:
             return None
