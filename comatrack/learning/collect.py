@@ -36,6 +36,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from comatrack.contract import N_WAYPOINTS, ProposerInput
+from comatrack.geometry import world_to_body
 from comatrack.planning.condition import ConditionConfig, condition_dim, encode_condition
 from comatrack.planning.kinematics import hold_waypoints
 from comatrack.policy import TrackingPolicy, load_policy, preset
@@ -255,8 +256,6 @@ def collect(args: CollectArgs) -> dict[str, Any]:
 
 def _belief_error(inputs: ProposerInput, info: dict[str, Any]) -> float:
     """Distance (m) between the latest target belief and the true target (the env's privileged info)."""
-    from comatrack.geometry import world_to_body
-
     truth = world_to_body(np.asarray(info["target_pose"], dtype=float)[:2], info["robot_pose"])
     return float(np.linalg.norm(np.asarray(inputs.window[-1].position, dtype=float) - truth))
 

@@ -117,11 +117,10 @@ class PursuitProposer:
 
     def propose(self, inputs: ProposerInput) -> np.ndarray:
         """Waypoints (H, 3) in the robot frame."""
-        distance = self.advance(inputs)
-        belief = latest_usable(inputs.window)
-        if belief is None:
+        aim = self._aim(inputs)
+        if aim is None:
             return hold_waypoints(self.config.horizon)
-        target, velocity = self._target_motion(belief)
+        distance, target, velocity = aim
         viewpoint = self._viewpoint(target, velocity, inputs, distance) if self.config.seek_sight else None
         return self._plan(target, velocity, viewpoint, distance)
 
@@ -129,13 +128,19 @@ class PursuitProposer:
         """The plan (H, 3) toward a viewpoint while lidar walls hide the predicted target, or ``None`` when
         the robot sees it (or has no usable belief, or no viewpoint qualifies), whatever ``seek_sight``
         says. Lets other proposers defer to pursuit while the target is hidden."""
-        distance = self.advance(inputs)
-        belief = latest_usable(inputs.window)
-        if belief is None:
+        aim = self._aim(inputs)
+        if aim is None:
             return None
-        target, velocity = self._target_motion(belief)
+        distance, target, velocity = aim
         viewpoint = self._viewpoint(target, velocity, inputs, distance)
         return None if viewpoint is None else self._plan(target, velocity, viewpoint, distance)
+
+    def _aim(self, inputs: ProposerInput) -> tuple[float, np.ndarray, np.ndarray] | None:
+        """This step's distance to keep (m, see :meth:`advance`) and the target's position (2,) and
+        velocity (2,) pursuit predicts with; ``None`` without a usable belief (the step still counts)."""
+        distance = self.advance(inputs)
+        belief = latest_usable(inputs.window)
+        return None if belief is None else (distance, *self._target_motion(belief))
 
     def _plan(self, target: np.ndarray, velocity: np.ndarray, viewpoint: np.ndarray | None,
               distance: float) -> np.ndarray:
