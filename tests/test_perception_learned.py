@@ -231,12 +231,28 @@ def test_text_encoder_handles_unknown_words_and_padding() -> None:
 def test_frames_rendered_by_two_processes_are_those_of_one() -> None:
     from comatrack.learning.perception_training import TrainArgs, load_frames
 
-    args = dict(episodes=2, duel_episodes=1, every=10, steps=10)
+    args = dict(episodes=2, duel_episodes=1, at_episodes=1, every=10, steps=10)
     one, two = load_frames(TrainArgs(workers=1, **args)), load_frames(TrainArgs(workers=2, **args))
     assert [(f.episode, f.step) for f in one] == [(f.episode, f.step) for f in two]
-    assert {f.episode for f in one} == {0, 1, 10_000}  # duel identities kept apart from the DT ones
+    assert {f.episode for f in one} == {0, 1, 10_000, 20_000}  # duel and AT identities kept apart from DT's
+    assert {f.suite for f in one} == {"dt", "duel-random", "at"}
     for a, b in zip(one, two):
         np.testing.assert_array_equal(a.obs["rgb"], b.obs["rgb"])
+    assert {f.episode for f in load_frames(TrainArgs(workers=1, **{**args, "duel_episodes": 0}))} == {0, 1, 20_000}
+
+
+@pytest.mark.slow
+def test_at_frames_train_the_detector_but_not_the_encoders() -> None:
+    from comatrack.learning.perception_training import TrainArgs, build_crop_set, build_detection_set, load_frames
+
+    frames = load_frames(TrainArgs(workers=1, episodes=1, duel_episodes=0, at_episodes=1, every=10, steps=10))
+    at = [f for f in frames if f.suite == "at"]
+    assert at and len(at) < len(frames)
+    images, _ = build_detection_set(frames)
+    assert len(images) == 4 * len(frames)
+    crops = build_crop_set(frames, min_height=6.0)
+    assert len(crops.boxes) and 20_000 not in set(crops.episode.tolist())
+    assert len(build_crop_set(at, min_height=6.0).boxes) == 0
 
 
 @pytest.mark.slow

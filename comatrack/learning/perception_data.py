@@ -22,7 +22,8 @@ class Frame:
 
     ``obs``: the env's observation dict; ``people``: seg id -> {"xy": (2,) robot frame m,
     "appearance": dict}; ``robots``: seg id -> (2,) robot-frame xy (m) of other robots (if known);
-    ``target``: the target's seg id; ``episode``: episode index; ``phrasing``: "seen"/"unseen".
+    ``target``: the target's seg id; ``episode``: episode index; ``phrasing``: "seen"/"unseen";
+    ``suite``: the suite it was rendered from.
     """
 
     obs: dict[str, Any]
@@ -32,6 +33,7 @@ class Frame:
     step: int
     phrasing: str = "seen"
     robots: dict[int, np.ndarray] = field(default_factory=dict)
+    suite: str = ""
 
     @property
     def observation(self) -> Observation:
@@ -79,7 +81,8 @@ def iter_frames(suite: str = "dt", split: str = "train", episodes: range | list[
                         if opponent_views and OPPONENT in env.sim.robots:
                             views.append((env.sim.observe(OPPONENT)[0], env.sim.robots[OPPONENT].pose))
                         buffer += [Frame(obs=dict(seen), people=_people(info, pose), target=int(info["target_seg_id"]),
-                                         episode=int(index), step=step, phrasing=phrasing) for seen, pose in views]
+                                         episode=int(index), step=step, phrasing=phrasing, suite=suite)
+                                   for seen, pose in views]
                     action = np.asarray(expert(obs, info), dtype=float)
                     action[2] = np.clip(action[2] + rng.normal(0.0, wander), -1.0, 1.0)
                     obs, _, terminated, truncated, info = env.step(action)

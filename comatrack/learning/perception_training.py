@@ -42,6 +42,8 @@ from comatrack.perception.networks import (CLASSES, PAD, STRIDE, UNK, CropEncode
 from comatrack.perception.oracle import mask_boxes, seg_label
 from comatrack.perception.phrases import LOWER, UPPER, compose
 
+EPISODE_OFFSETS = {"duel-random": 10_000, "at": 20_000}
+"""Added to the episode index of a suite's frames so that (episode, seg id) identities stay distinct."""
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "perception" / "data" / "perception_cnn.pt"
 
 
@@ -55,6 +57,10 @@ class TrainArgs:
     """train-split DT episodes to render"""
     duel_episodes: int = 60
     """train-split duel-random episodes to render (robots in view)"""
+    at_episodes: int = 0
+    """train-split AT episodes to render for the detector only (crowds of look-alikes that cross and hide
+    one another; their crops stay out of the encoders' data, where clones would be negatives that look
+    the same)"""
     opponent_views: int = 1
     """1: duel episodes also give frames from the opponent's cameras, so the tracker's own (grey) body is
     labelled "robot" too (0: tracker frames only; then the opponent's perception never learns to see the
@@ -142,9 +148,11 @@ def load_frames(args: TrainArgs) -> list:
     chunks = np.array_split(np.arange(args.episodes), max(1, args.workers))
     dt_jobs = [("dt", range(int(c[0]), int(c[-1]) + 1), args.every, args.steps, args.seed, False)
                for c in chunks if len(c)]
-    duel_jobs = [("duel-random", range(args.duel_episodes), args.every, args.steps, args.seed,
-                  bool(args.opponent_views))] if args.duel_episodes else []
-    jobs = dt_jobs + duel_jobs
+    other_jobs = [("duel-random", range(args.duel_episodes), args.every, args.steps, args.seed,
+                   bool(args.opponent_views))] if args.duel_episodes else []
+    if args.at_episodes:
+        other_jobs.append(("at", range(args.at_episodes), args.every, args.steps, args.seed, False))
+    jobs = dt_jobs + other_jobs
     if args.workers > 1 and len(jobs) > 1:
         import multiprocessing
 
@@ -153,9 +161,9 @@ def load_frames(args: TrainArgs) -> list:
     else:
         parts = [_render(job) for job in jobs]
     frames = [frame for part in parts[: len(dt_jobs)] for frame in part]
-    for part in parts[len(dt_jobs):]:
+    for job, part in zip(other_jobs, parts[len(dt_jobs):]):
         for frame in part:  # keep identities (episode, seg id) distinct from the DT episodes'
-            frame.episode += 10_000
+            frame.episode += EPISODE_OFFSETS[job[0]]
         frames += part
     if args.cache:
         with open(args.cache, "wb") as handle:
@@ -213,10 +221,14 @@ class CropSet:
 
 
 def build_crop_set(frames: list, min_height: float) -> CropSet:
+    """Person crops of ``frames`` for the encoders; AT frames are left out (their clones share one look,
+    so as re-ID negatives they would ask the crop encoder to tell identical crops apart)."""
     images, boxes, identity, look, episode = [], [], [], [], []
     ids: dict[tuple, int] = {}
     looks: dict[tuple, int] = {}
     for frame in frames:
+        if frame.suite == "at":
+            continue
         rgb, seg = frame.obs["rgb"], frame.obs["segmentation"]
         for v in range(len(VIEWS)):
             for sid, box, pixels in mask_boxes(seg[v], 20):
