@@ -256,6 +256,28 @@ def test_at_frames_train_the_detector_but_not_the_encoders() -> None:
 
 
 @pytest.mark.slow
+def test_a_frame_cache_rendered_with_other_arguments_is_refused(tmp_path: Path) -> None:
+    import pickle
+
+    from comatrack.learning.perception_training import (CALIBRATION_FIELDS, TRAINING_FIELDS, TrainArgs, cache_key,
+                                                         load_calibration_frames, load_frames, write_cache)
+
+    path = tmp_path / "frames.pkl"
+    args = TrainArgs(cache=str(path), workers=1)
+    write_cache(path, cache_key(args, TRAINING_FIELDS), ["frame"])
+    write_cache(str(path) + ".calib", cache_key(args, CALIBRATION_FIELDS), ["calibration frame"])
+    assert load_frames(args) == ["frame"]  # read back, nothing rendered
+    assert load_calibration_frames(args) == ["calibration frame"]
+    with pytest.raises(ValueError, match=r"at_episodes 0 \(now 3\)"):
+        load_frames(dataclasses.replace(args, at_episodes=3))
+    with pytest.raises(ValueError, match=r"calib_episodes 12 \(now 4\)"):
+        load_calibration_frames(dataclasses.replace(args, calib_episodes=4))
+    with open(path, "wb") as handle:  # a cache written before the arguments were recorded
+        pickle.dump(["frame"], handle)
+    with pytest.raises(ValueError, match="older version"):
+        load_frames(args)
+
+
 def test_opponent_views_label_the_trackers_own_body_as_a_robot() -> None:
     from comatrack.learning.perception_data import collect
     from comatrack.perception.oracle import mask_boxes, seg_label

@@ -193,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
 
         with open(args.frames, "rb") as handle:
             frames = pickle.load(handle)
+        if isinstance(frames, dict):  # a train-perception frame cache: {"key": ..., "frames": [...]}
+            frames = frames["frames"]
     else:
         from comatrack.learning.perception_data import collect
 

@@ -74,7 +74,8 @@ class TrainArgs:
     calib_precision: float = 0.90
     """calibrated threshold: the lowest whose precision on the held-out frames reaches this"""
     cache: str = ""
-    """pickle file caching the rendered frames (empty: no cache; calibration frames go to <cache>.calib)"""
+    """pickle file caching the rendered frames with the arguments they were rendered with (empty: no cache;
+    calibration frames go to <cache>.calib); a cache rendered with other arguments is refused"""
     detector_epochs: int = 12
     """passes over the views for the detector (0 with ``init``: keep its detector, only calibrate)"""
     embed_steps: int = 2000
@@ -117,17 +118,50 @@ def load_calibration_frames(args: TrainArgs) -> list:
     if not args.calib_episodes:
         return []
     path = Path(args.cache + ".calib") if args.cache else None
+    key = cache_key(args, CALIBRATION_FIELDS)
     if path is not None and path.exists():
-        with open(path, "rb") as handle:
-            return pickle.load(handle)
+        return read_cache(path, key)
     from comatrack.learning.perception_data import collect
 
     frames = collect("dt", "train", range(args.episodes, args.episodes + args.calib_episodes), every=args.every,
                      steps=args.steps, seed=args.seed)
     if path is not None:
-        with open(path, "wb") as handle:
-            pickle.dump(frames, handle)
+        write_cache(path, key, frames)
     return frames
+
+
+TRAINING_FIELDS = ("episodes", "duel_episodes", "at_episodes", "opponent_views", "every", "steps", "seed")
+"""The :class:`TrainArgs` that decide which training frames are rendered (a frame cache records them)."""
+CALIBRATION_FIELDS = ("episodes", "calib_episodes", "every", "steps", "seed")
+"""The same for the calibration frames (``episodes`` is where their episodes start)."""
+
+
+def cache_key(args: TrainArgs, names: tuple[str, ...]) -> dict[str, int]:
+    """The values of ``names`` in ``args``: what a frame cache was rendered with."""
+    return {name: getattr(args, name) for name in names}
+
+
+def write_cache(path: str | Path, key: dict[str, int], frames: list) -> None:
+    """Pickle ``frames`` to ``path`` with the ``key`` they were rendered with."""
+    with open(path, "wb") as handle:
+        pickle.dump({"key": key, "frames": frames}, handle)
+
+
+def read_cache(path: str | Path, key: dict[str, int]) -> list:
+    """The frames cached at ``path``; ``ValueError`` naming the differences when they were rendered with
+    other arguments than ``key`` (or by a version that did not record them), as the flags would otherwise
+    be silently ignored."""
+    with open(path, "rb") as handle:
+        cached = pickle.load(handle)
+    if not isinstance(cached, dict) or "key" not in cached:
+        raise ValueError(f"frame cache {path} does not record the arguments it was rendered with (written by an "
+                         "older version): delete it or pass another --cache path")
+    differ = {name: (cached["key"].get(name), value) for name, value in key.items()
+              if cached["key"].get(name) != value}
+    if differ:
+        listed = ", ".join(f"{name} {old!r} (now {new!r})" for name, (old, new) in differ.items())
+        raise ValueError(f"frame cache {path} was rendered with {listed}: delete it or pass another --cache path")
+    return cached["frames"]
 
 
 def _render(job: tuple[str, range, int, int, int, bool]) -> list:
@@ -142,9 +176,9 @@ def _render(job: tuple[str, range, int, int, int, bool]) -> list:
 def load_frames(args: TrainArgs) -> list:
     """Rendered train frames (from the cache when it exists); ``workers`` processes render chunks of the
     episodes (the same frames as one process: an episode's frames depend only on its index and seed)."""
+    key = cache_key(args, TRAINING_FIELDS)
     if args.cache and Path(args.cache).exists():
-        with open(args.cache, "rb") as handle:
-            return pickle.load(handle)
+        return read_cache(args.cache, key)
     chunks = np.array_split(np.arange(args.episodes), max(1, args.workers))
     dt_jobs = [("dt", range(int(c[0]), int(c[-1]) + 1), args.every, args.steps, args.seed, False)
                for c in chunks if len(c)]
@@ -166,8 +200,7 @@ def load_frames(args: TrainArgs) -> list:
             frame.episode += EPISODE_OFFSETS[job[0]]
         frames += part
     if args.cache:
-        with open(args.cache, "wb") as handle:
-            pickle.dump(frames, handle)
+        write_cache(args.cache, key, frames)
     return frames
 
 
@@ -551,8 +584,7 @@ def train(args: TrainArgs, log=print) -> dict:
         tmp = tempfile.TemporaryDirectory(prefix="train-perception-")
         if not args.cache:
             args = replace(args, cache=str(Path(tmp.name) / "frames.pkl"))
-            with open(args.cache, "wb") as handle:
-                pickle.dump(frames, handle)
+            write_cache(args.cache, cache_key(args, TRAINING_FIELDS), frames)
         worker = multiprocessing.get_context("spawn").Process(
             target=_encoder_worker, args=(args, str(Path(tmp.name) / "encoders.pt")))
         worker.start()
