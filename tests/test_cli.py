@@ -253,6 +253,41 @@ def test_spawned_bench_workers_run_torch_on_one_thread_whatever_omp_num_threads_
         == capability
 
 
+BROKEN_PLUGIN = '''
+from comatrack.sim.bench import PolicySpec, register_policy
+
+
+def _factory(env, role, overrides):
+    raise ValueError("this policy cannot be built")
+
+
+register_policy("broken", PolicySpec(_factory, sensors="none"))
+'''
+
+
+def test_a_policy_that_cannot_be_built_stops_a_bench_with_workers_with_its_error(tmp_path, episodes_file,
+                                                                                 monkeypatch):
+    import signal
+
+    (tmp_path / "broken_plugin.py").write_text(BROKEN_PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))  # spawned workers inherit sys.path
+
+    def hung(*_):
+        raise TimeoutError("the bench did not stop")
+
+    previous = signal.signal(signal.SIGALRM, hung)
+    signal.alarm(120)  # the workers' failing initializer used to be retried for ever
+    try:
+        with pytest.raises(ValueError, match="cannot be built"):
+            run_bench(BenchConfig(suite="stt", split="val", policy="broken", workers=2, out=str(tmp_path / "run"),
+                                  episodes_file=str(episodes_file), plugins=("broken_plugin",)), progress=False)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+        POLICIES.pop("broken", None)
+        sys.modules.pop("broken_plugin", None)
+
+
 def _record(index: int, success: bool, episode_hash: str = "h", following: int = 50, policy: str = "p") -> dict:
     return {"episode_index": index, "episode_hash": f"{episode_hash}{index}", "success": success,
             "collision": False, "lost": not success, "steps": 100, "following_steps": following,

@@ -187,7 +187,11 @@ def one_torch_thread() -> Iterator[None]:
 
 
 def _init_pool_worker(config: BenchConfig) -> None:
-    _init_worker(config)
+    try:
+        _init_worker(config)
+    except Exception as error:  # raised by the first task instead: a pool replaces a worker whose initializer
+        _WORKER["init_error"] = error  # fails, again and again, and the run would never end
+        return
     torch = _loaded_torch()
     if torch is not None:  # one thread even where the caller's OMP_NUM_THREADS asks for more
         torch.set_num_threads(1)
@@ -227,6 +231,8 @@ def evaluate(env: TrackEnv | Sequence[TrackEnv], policy: Policy, episodes: int, 
 
 
 def _worker_run(index: int) -> dict[str, Any]:
+    if "init_error" in _WORKER:
+        raise _WORKER["init_error"]
     record = run_episode(_WORKER["env"], _WORKER["policy"], index)
     record["policy"] = _WORKER["policy_name"]
     if _WORKER["torch_cpu_capability"] is not None:
