@@ -12,12 +12,14 @@ for other detectors, from the segmentation pixels under each detection's box, so
 not change who was detected; ``--radius R`` relabels by floor position within R m instead), replays the
 episodes through ``kalman`` and ``none`` and prints the fraction of steps on the true target (and the
 strict fraction, where a coasting lock counts only while the target is undetected), identity switches per
-episode and belief position error; ``--slips`` counts the steps where ``kalman``'s lock leaves the target,
-by how (moved to another track, or its track took someone else's detection while the target was unseen
-or detected elsewhere). E.g. ``python benchmarks/memory.py --sim at --detector oracle
---episodes 20 --cache /tmp/at_oracle.npz`` (10-25 s an episode with the oracle on one core; with ``--cache`` the
-recording is saved, and replayed in seconds on the next run). This script joins sim and stages; the memory
-package itself never imports sim.
+episode and belief position error (the first with a 95 % bootstrap interval over episodes);
+``--against key=value,...`` replays ``kalman`` with those parameters too and compares the two episode by
+episode (on 40 AT val episodes the interval is about 14 points wide, so compare runs this way); ``--slips``
+counts the steps where ``kalman``'s lock leaves the target, by how (moved to another track, or its track
+took someone else's detection while the target was unseen or detected elsewhere). E.g. ``python
+benchmarks/memory.py --sim at --detector oracle --episodes 20 --cache /tmp/at_oracle.npz`` (10-25 s an
+episode with the oracle on one core; with ``--cache`` the recording is saved, and replayed in seconds on the
+next run). This script joins sim and stages; the memory package itself never imports sim.
 """
 
 from __future__ import annotations
@@ -166,8 +168,54 @@ def sim_identity(args: argparse.Namespace) -> None:
             for k, m in enumerate(per):
                 print(f"    episode {k:3d}: steps={m.steps:4d}  correct={m.correct_fraction:6.1%}  "
                       f"switches={m.id_switches:3d}  pos_err={m.position_error:5.2f} m")
+        if name == "kalman":
+            base = [m.correct_fraction for m in per]
+            low, high = bootstrap_interval(np.array(base))
+            print(f"    steps on the target, 95 % interval over episodes: [{low:.1%}, {high:.1%}]")
+    if args.against:
+        overrides = parse_overrides(args.against)
+        _, per = evaluate_memory(build("memory", "kalman", **overrides), episodes)
+        print("  " + paired_comparison(base, [m.correct_fraction for m in per], args.against))
     if args.slips:
         print_slips(episodes, args.per_episode)
+
+
+def bootstrap_interval(values: np.ndarray, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """95 % percentile-bootstrap interval of the mean of ``values`` (one per episode)."""
+    rng = np.random.default_rng(seed)
+    means = values[rng.integers(0, len(values), (resamples, len(values)))].mean(axis=1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def parse_overrides(text: str) -> dict:
+    """``"a=1,b=true"`` as ``{"a": 1, "b": True}`` (values read as JSON, else kept as strings)."""
+    import json
+
+    out = {}
+    for item in filter(None, text.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--against wants key=value items, got {item!r}")
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value
+    return out
+
+
+def paired_comparison(base: list[float], new: list[float], label: str) -> str:
+    """One line: how the per-episode fractions of steps on the target moved from ``base`` to ``new`` (the same
+    episodes): episodes up or down by more than a point, the mean change with its 95 % paired bootstrap
+    interval, and the exact sign test on the episodes that moved. Most of a recording's episodes replay the
+    same either way and one decision turns a whole episode, so a mean change of a few points is often noise."""
+    from scipy.stats import binomtest
+
+    diff = np.array(new) - np.array(base)
+    up, down = int(np.sum(diff > 0.01)), int(np.sum(diff < -0.01))
+    low, high = bootstrap_interval(diff)
+    p = binomtest(up, up + down, 0.5).pvalue if up + down else 1.0
+    return (f"kalman with {label}: {100 * diff.mean():+.1f} points [{100 * low:+.1f}, {100 * high:+.1f}], "
+            f"{up} episodes up, {down} down, {len(diff) - up - down} within a point (sign test p = {p:.2f})")
 
 
 def main() -> None:
@@ -187,6 +235,8 @@ def main() -> None:
     parser.add_argument("--radius", type=float, default=None, help="relabel non-oracle detections to true people "
                         "within this radius (m) (default: the recording's 0.6 m)")
     parser.add_argument("--per-episode", action="store_true", help="print each episode's --sim metrics")
+    parser.add_argument("--against", default="", help="also replay kalman with these parameters (key=value,...) "
+                        "and compare it episode by episode with the default (with --sim)")
     parser.add_argument("--slips", action="store_true", help="count where kalman's lock leaves the target in --sim "
                         "episodes, by kind (with --per-episode, each one)")
     args = parser.parse_args()

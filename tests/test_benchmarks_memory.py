@@ -1,0 +1,35 @@
+"""``benchmarks/memory.py``'s episode-by-episode comparison of two memory configurations."""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+spec = importlib.util.spec_from_file_location("memory_benchmark", Path(__file__).parents[1] / "benchmarks" / "memory.py")
+memory_benchmark = importlib.util.module_from_spec(spec)
+sys.modules[spec.name] = memory_benchmark
+spec.loader.exec_module(memory_benchmark)
+
+
+def test_paired_comparison_counts_the_episodes_that_moved() -> None:
+    base = [0.9, 0.5, 0.8, 1.0, 0.7]
+    new = [0.9, 0.9, 0.6, 1.0, 0.705]  # one up by 40 points, one down by 20, three within a point
+    line = memory_benchmark.paired_comparison(base, new, "x=1")
+    assert line.startswith("kalman with x=1: +4.1 points")
+    assert "1 episodes up, 1 down, 3 within a point" in line and "p = 1.00" in line
+
+
+def test_the_bootstrap_interval_holds_the_mean_and_narrows_with_more_episodes() -> None:
+    rng = np.random.default_rng(0)
+    few, many = rng.uniform(0, 1, 10), rng.uniform(0, 1, 1000)
+    (a, b), (c, d) = memory_benchmark.bootstrap_interval(few), memory_benchmark.bootstrap_interval(many)
+    assert a < few.mean() < b and c < many.mean() < d and d - c < b - a
+
+
+def test_overrides_are_read_as_json_and_bad_items_stop_the_run() -> None:
+    assert memory_benchmark.parse_overrides("rescue_distance=0,cascade=false,selection=auto") == \
+        {"rescue_distance": 0, "cascade": False, "selection": "auto"}
+    with pytest.raises(SystemExit, match="key=value"):
+        memory_benchmark.parse_overrides("rescue_distance")
