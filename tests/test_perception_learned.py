@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -201,6 +202,18 @@ def test_text_grounder_swapping_colours_changes_the_choice(frames) -> None:
     b = grounder.text_embedding("Follow the person in the blue shirt and red jeans.")
     c = grounder.text_embedding("Your target is the man with a red top and blue pants; chase them.")
     assert float(a @ c) > float(b @ c)
+
+
+def test_eval_perception_takes_another_checkpoint(frames, tmp_path: Path) -> None:
+    from comatrack.learning.perception_eval import evaluate_family
+
+    def figures(**kwargs) -> str:
+        out = evaluate_family(frames[:2], "cnn", **kwargs)
+        return json.dumps({k: v for k, v in out.items() if not k.startswith("latency")}, sort_keys=True)  # NaN too
+
+    assert figures(checkpoint=str(DEFAULT_CHECKPOINT)) == figures()
+    with pytest.raises(FileNotFoundError, match="nothing.pt"):
+        evaluate_family(frames[:1], "cnn", checkpoint=str(tmp_path / "nothing.pt"))
 
 
 def test_learned_stages_reject_bad_input(frames) -> None:

@@ -140,12 +140,14 @@ def grounding_top1(frames: list, embedder, grounder) -> dict[str, tuple[float, i
     return {k: (v[0] / max(v[1], 1), v[1]) for k, v in counts.items()}
 
 
-def evaluate_family(frames: list, family: str, min_height: float = 8.0) -> dict[str, Any]:
-    """All figures of one family over ``frames``."""
+def evaluate_family(frames: list, family: str, min_height: float = 8.0, checkpoint: str = "") -> dict[str, Any]:
+    """All figures of one family over ``frames``; ``checkpoint``: weights for the ``cnn`` family's three
+    stages instead of the shipped ones."""
     det_name, emb_name, gr_name = FAMILIES[family]
-    detector = registry.build("detector", det_name)
-    embedder = registry.build("embedder", emb_name)
-    grounder = registry.build("grounder", gr_name)
+    weights = {"checkpoint": checkpoint} if checkpoint and family == "cnn" else {}
+    detector = registry.build("detector", det_name, **weights)
+    embedder = registry.build("embedder", emb_name, **weights)
+    grounder = registry.build("grounder", gr_name, **weights)
     stats, robots = DetectionStats(), DetectionStats()
     latencies = []
     e2e = {}
@@ -186,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--min-height", type=float, default=8.0)
     parser.add_argument("--frames", default="", help="pickle of frames to use instead of rendering")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--checkpoint", default="", help="perception checkpoint for the cnn family (default: the "
+                        "shipped one)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     if args.frames:
@@ -203,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     source = {"source": args.frames} if args.frames else {"suite": args.suite, "split": args.split}
     print(json.dumps({"frames": len(frames), **source}))
     for family in args.families.split(","):
-        print(json.dumps(evaluate_family(frames, family.strip(), args.min_height)), flush=True)
+        print(json.dumps(evaluate_family(frames, family.strip(), args.min_height, args.checkpoint)), flush=True)
     return 0
 
 
