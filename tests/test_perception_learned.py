@@ -268,7 +268,6 @@ def test_at_frames_train_the_detector_but_not_the_encoders() -> None:
     assert len(build_crop_set(at, min_height=6.0).boxes) == 0
 
 
-@pytest.mark.slow
 def test_a_frame_cache_rendered_with_other_arguments_is_refused(tmp_path: Path) -> None:
     import pickle
 
@@ -291,6 +290,7 @@ def test_a_frame_cache_rendered_with_other_arguments_is_refused(tmp_path: Path) 
         load_frames(args)
 
 
+@pytest.mark.slow
 def test_opponent_views_label_the_trackers_own_body_as_a_robot() -> None:
     from comatrack.learning.perception_data import collect
     from comatrack.perception.oracle import mask_boxes, seg_label
