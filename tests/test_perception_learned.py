@@ -271,8 +271,9 @@ def test_at_frames_train_the_detector_but_not_the_encoders() -> None:
 def test_a_frame_cache_rendered_with_other_arguments_is_refused(tmp_path: Path) -> None:
     import pickle
 
+    from comatrack.learning.perception_data import write_frame_cache as write_cache
     from comatrack.learning.perception_training import (CALIBRATION_FIELDS, TRAINING_FIELDS, TrainArgs, cache_key,
-                                                         load_calibration_frames, load_frames, write_cache)
+                                                         load_calibration_frames, load_frames)
 
     path = tmp_path / "frames.pkl"
     args = TrainArgs(cache=str(path), workers=1)

@@ -7,7 +7,9 @@ segmentation id, robot-frame floor position (m) and appearance attributes.
 
 from __future__ import annotations
 
+import pickle
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
@@ -100,3 +102,30 @@ def iter_frames(suite: str = "dt", split: str = "train", episodes: range | list[
 def collect(suite: str = "dt", split: str = "train", episodes: range | list[int] = range(10), **kwargs: Any) -> list[Frame]:
     """:func:`iter_frames` as a list."""
     return list(iter_frames(suite, split, episodes, **kwargs))
+
+
+def write_frame_cache(path: str | Path, key: dict[str, int], frames: list[Frame]) -> None:
+    """Pickle ``frames`` to ``path`` with the ``key`` (rendering arguments) they were rendered with."""
+    with open(path, "wb") as handle:
+        pickle.dump({"key": key, "frames": frames}, handle)
+
+
+def read_frame_cache(path: str | Path, key: dict[str, int] | None = None) -> list[Frame]:
+    """The frames cached at ``path`` by :func:`write_frame_cache`. Given ``key``, a cache rendered with other
+    arguments (or by a version that did not record them) raises ``ValueError`` naming the differences, as
+    the arguments would otherwise be silently ignored; a plain pickled list of frames is read only without
+    ``key``."""
+    with open(path, "rb") as handle:
+        cached = pickle.load(handle)
+    keyed = isinstance(cached, dict) and "key" in cached
+    if key is None:
+        return cached["frames"] if keyed else cached
+    if not keyed:
+        raise ValueError(f"frame cache {path} does not record the arguments it was rendered with (written by an "
+                         "older version): delete it or pass another --cache path")
+    differ = {name: (cached["key"].get(name), value) for name, value in key.items()
+              if cached["key"].get(name) != value}
+    if differ:
+        listed = ", ".join(f"{name} {old!r} (now {new!r})" for name, (old, new) in differ.items())
+        raise ValueError(f"frame cache {path} was rendered with {listed}: delete it or pass another --cache path")
+    return cached["frames"]

@@ -193,12 +193,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     if args.frames:
-        import pickle
+        from comatrack.learning.perception_data import read_frame_cache
 
-        with open(args.frames, "rb") as handle:
-            frames = pickle.load(handle)
-        if isinstance(frames, dict):  # a train-perception frame cache: {"key": ..., "frames": [...]}
-            frames = frames["frames"]
+        frames = read_frame_cache(args.frames)  # a train-perception cache, or a pickled list of frames
     else:
         from comatrack.learning.perception_data import collect
 

@@ -25,7 +25,6 @@ shared, oversubscribed machine ``--threads 1`` is several times faster than 2 (t
 from __future__ import annotations
 
 import argparse
-import pickle
 import time
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
@@ -35,6 +34,7 @@ import torch
 from torch.nn import functional as F
 
 from comatrack.contract import VIEWS
+from comatrack.learning.perception_data import read_frame_cache, write_frame_cache
 from comatrack.perception.language import COLOURS, tokenize
 from comatrack.perception.common import box_iou
 from comatrack.perception.networks import (CLASSES, PAD, STRIDE, UNK, CropEncoder, DetectorNet, TextEncoder,
@@ -120,13 +120,13 @@ def load_calibration_frames(args: TrainArgs) -> list:
     path = Path(args.cache + ".calib") if args.cache else None
     key = cache_key(args, CALIBRATION_FIELDS)
     if path is not None and path.exists():
-        return read_cache(path, key)
+        return read_frame_cache(path, key)
     from comatrack.learning.perception_data import collect
 
     frames = collect("dt", "train", range(args.episodes, args.episodes + args.calib_episodes), every=args.every,
                      steps=args.steps, seed=args.seed)
     if path is not None:
-        write_cache(path, key, frames)
+        write_frame_cache(path, key, frames)
     return frames
 
 
@@ -139,29 +139,6 @@ CALIBRATION_FIELDS = ("episodes", "calib_episodes", "every", "steps", "seed")
 def cache_key(args: TrainArgs, names: tuple[str, ...]) -> dict[str, int]:
     """The values of ``names`` in ``args``: what a frame cache was rendered with."""
     return {name: getattr(args, name) for name in names}
-
-
-def write_cache(path: str | Path, key: dict[str, int], frames: list) -> None:
-    """Pickle ``frames`` to ``path`` with the ``key`` they were rendered with."""
-    with open(path, "wb") as handle:
-        pickle.dump({"key": key, "frames": frames}, handle)
-
-
-def read_cache(path: str | Path, key: dict[str, int]) -> list:
-    """The frames cached at ``path``; ``ValueError`` naming the differences when they were rendered with
-    other arguments than ``key`` (or by a version that did not record them), as the flags would otherwise
-    be silently ignored."""
-    with open(path, "rb") as handle:
-        cached = pickle.load(handle)
-    if not isinstance(cached, dict) or "key" not in cached:
-        raise ValueError(f"frame cache {path} does not record the arguments it was rendered with (written by an "
-                         "older version): delete it or pass another --cache path")
-    differ = {name: (cached["key"].get(name), value) for name, value in key.items()
-              if cached["key"].get(name) != value}
-    if differ:
-        listed = ", ".join(f"{name} {old!r} (now {new!r})" for name, (old, new) in differ.items())
-        raise ValueError(f"frame cache {path} was rendered with {listed}: delete it or pass another --cache path")
-    return cached["frames"]
 
 
 def _render(job: tuple[str, range, int, int, int, bool]) -> list:
@@ -178,7 +155,7 @@ def load_frames(args: TrainArgs) -> list:
     episodes (the same frames as one process: an episode's frames depend only on its index and seed)."""
     key = cache_key(args, TRAINING_FIELDS)
     if args.cache and Path(args.cache).exists():
-        return read_cache(args.cache, key)
+        return read_frame_cache(args.cache, key)
     chunks = np.array_split(np.arange(args.episodes), max(1, args.workers))
     dt_jobs = [("dt", range(int(c[0]), int(c[-1]) + 1), args.every, args.steps, args.seed, False)
                for c in chunks if len(c)]
@@ -200,7 +177,7 @@ def load_frames(args: TrainArgs) -> list:
             frame.episode += EPISODE_OFFSETS[job[0]]
         frames += part
     if args.cache:
-        write_cache(args.cache, key, frames)
+        write_frame_cache(args.cache, key, frames)
     return frames
 
 
@@ -584,7 +561,7 @@ def train(args: TrainArgs, log=print) -> dict:
         tmp = tempfile.TemporaryDirectory(prefix="train-perception-")
         if not args.cache:
             args = replace(args, cache=str(Path(tmp.name) / "frames.pkl"))
-            write_cache(args.cache, cache_key(args, TRAINING_FIELDS), frames)
+            write_frame_cache(args.cache, cache_key(args, TRAINING_FIELDS), frames)
         worker = multiprocessing.get_context("spawn").Process(
             target=_encoder_worker, args=(args, str(Path(tmp.name) / "encoders.pt")))
         worker.start()
