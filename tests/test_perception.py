@@ -553,6 +553,24 @@ def test_detection_scoring_counts_hits_misses_and_false_alarms() -> None:
     assert summary["precision"] == pytest.approx(0.5) and summary["recall"] == pytest.approx(0.5)
 
 
+def test_detection_scoring_counts_crowded_people_apart() -> None:
+    from comatrack.learning.perception_eval import DetectionStats, score_detections
+
+    # two people side by side (0.5 m apart) and one alone
+    people = (SyntheticPerson(3.0, 0.25, "red", "black"), SyntheticPerson(3.0, -0.25, "blue", "white"),
+              SyntheticPerson(-3.0, 1.0, "green", "black"))
+    frame = _frame(render(_scene(*people)), people)
+    dets = OracleDetector().detect(frame.observation)
+    stats = DetectionStats()
+    score_detections(frame, dets, stats)
+    assert (stats.crowded_tp, stats.crowded_fn) == (2, 0) and stats.tp == 3
+    stats = DetectionStats()
+    score_detections(frame, [d for d in dets if d.extra["seg_id"] != 1001], stats)  # one of the pair missed
+    assert (stats.crowded_tp, stats.crowded_fn) == (1, 1) and stats.fn == 1
+    assert stats.summary()["recall_crowded"] == pytest.approx(0.5)
+    assert np.isnan(DetectionStats().summary()["recall_crowded"])
+
+
 def test_detection_scoring_of_robots_counts_only_robots() -> None:
     from comatrack.learning.perception_eval import DetectionStats, score_detections
 

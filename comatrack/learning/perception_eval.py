@@ -2,7 +2,8 @@
 
 Figures, per family (oracle, classical, cnn):
 * detection precision/recall: per view, IoU >= 0.5 against the segmentation boxes of people at least
-  ``min_height`` px tall (smaller people and predictions on them are ignored); the same for robots
+  ``min_height`` px tall (smaller people and predictions on them are ignored); ``recall_crowded``: the
+  recall of the boxes of people with someone else within 0.6 m (``CROWDED_M``); the same for robots
   (``robot_precision``/``robot_recall``, in frames with robots in view: the duel suites);
 * floor-point error (m): fused detection vs. the person's true floor position, median and 90th percentile;
 * re-ID rank-1: a person in a later frame vs. the people of an earlier frame of the episode (oracle boxes);
@@ -49,12 +50,33 @@ class DetectionStats:
     fp: int = 0
     fn: int = 0
     floor_errors: list[float] = field(default_factory=list)
+    crowded_tp: int = 0
+    """of ``tp``, boxes of people with another person within ``CROWDED_M`` on the floor"""
+    crowded_fn: int = 0
+    """of ``fn``, the same"""
 
     def summary(self) -> dict[str, float]:
         errors = np.array(self.floor_errors) if self.floor_errors else np.array([np.nan])
+        crowded = self.crowded_tp + self.crowded_fn
         return {"precision": self.tp / max(self.tp + self.fp, 1), "recall": self.tp / max(self.tp + self.fn, 1),
                 "tp": self.tp, "fp": self.fp, "fn": self.fn,
+                "recall_crowded": self.crowded_tp / crowded if crowded else float("nan"), "crowded_boxes": crowded,
                 "floor_median_m": float(np.median(errors)), "floor_p90_m": float(np.percentile(errors, 90))}
+
+
+CROWDED_M = 0.6
+"""People whose floor positions are closer than this (m) count as crowded: side by side or one half behind
+the other, where a centre-heatmap detector tends to put one box between the two."""
+
+
+def crowded_people(frame) -> set[int]:
+    """Seg ids of the frame's people with another person within ``CROWDED_M`` on the floor."""
+    ids = list(frame.people)
+    if len(ids) < 2:
+        return set()
+    xy = np.array([frame.people[sid]["xy"] for sid in ids], dtype=float)
+    distance = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.diag(np.full(len(ids), np.inf))
+    return {sid for sid, near in zip(ids, distance.min(axis=1) < CROWDED_M) if near}
 
 
 def score_detections(frame, detections: Sequence[Detection], stats: DetectionStats, min_height: float = 8.0,
@@ -64,6 +86,7 @@ def score_detections(frame, detections: Sequence[Detection], stats: DetectionSta
     from comatrack.contract import VIEWS
 
     matched: dict[int, Detection] = {}
+    crowded = crowded_people(frame)
     for v, view in enumerate(VIEWS):
         truth = truth_boxes(frame, v, label)
         preds = [(det, part[1]) for det in detections if det.label == label
@@ -88,6 +111,9 @@ def score_detections(frame, detections: Sequence[Detection], stats: DetectionSta
                 if not small_match:
                     stats.fp += 1
         stats.fn += int(np.sum(big & ~used))
+        close = np.array([sid in crowded for sid, _ in truth], bool)
+        stats.crowded_tp += int(np.sum(big & used & close))
+        stats.crowded_fn += int(np.sum(big & ~used & close))
     for sid, det in matched.items():
         if label == "person" and det.floor_xy is not None and sid in frame.people:
             stats.floor_errors.append(float(np.linalg.norm(det.floor_xy - frame.people[sid]["xy"])))
