@@ -1,4 +1,5 @@
-"""Pieces of the perception training: threshold calibration, token noise, the clean augmentation grammar,
+"""Pieces of the perception training: threshold calibration, the pasted look-alikes, token noise, the clean
+augmentation grammar,
 stride-2 targets, the context levels, the GIoU box loss, warm start, BatchNorm folding and the checkpoint's
 threshold and architecture (no simulator)."""
 
@@ -12,8 +13,8 @@ import pytest
 import torch
 
 from comatrack.contract import SEG_PERSON_BASE
-from comatrack.learning.perception_training import (calibrate_threshold, centre_giou_loss, detector_targets,
-                                                    token_noise, warm_start)
+from comatrack.learning.perception_training import (build_detection_set, calibrate_threshold, centre_giou_loss,
+                                                    detector_targets, paste_clone, token_noise, warm_start)
 from comatrack.perception import CNNDetector
 from comatrack.perception.language import tokenize
 from comatrack.perception.networks import STRIDE, UNK, DetectorNet, Vocabulary, fuse_batchnorm
@@ -65,6 +66,43 @@ def test_calibration_picks_the_lowest_threshold_reaching_the_precision() -> None
     threshold, table = calibrate_threshold(only_false, [frame], target_precision=0.9)
     assert all(p == 0.0 for p, _ in table.values())
     assert calibrate_threshold(net, [], 0.9)[0] == 0.4
+
+
+def test_a_pasted_clone_stands_beside_its_original_with_its_own_box() -> None:
+    frame = _frame([(40, 20, 52, 80)])  # one person 12 px wide
+    rgb, seg = frame.obs["rgb"][0].copy(), frame.obs["segmentation"][0]
+    rgb[seg == SEG_PERSON_BASE] = (200, 30, 30)
+    fronts = behinds = 0
+    for seed in range(40):
+        out_rgb, out_seg = paste_clone(rgb, seg, np.random.default_rng(seed))
+        assert np.array_equal(seg, frame.obs["segmentation"][0]) and out_seg is not seg  # inputs untouched
+        copy = out_seg == SEG_PERSON_BASE + 1
+        ys, xs = np.nonzero(copy)
+        shift = xs.max() + 1 - 52 if xs.mean() > 46 else 40 - xs.min()  # from the copy's far edge
+        assert 6 <= shift <= 14 and ys.min() == 20 and ys.max() == 79  # 0.5-1.1 widths sideways, same rows
+        assert np.all(out_rgb[copy] == (200, 30, 30))  # the same look
+        original = np.count_nonzero(out_seg == SEG_PERSON_BASE)
+        if original < 12 * 60:
+            fronts += 1  # pasted in front: the original is partly hidden
+        else:
+            behinds += 1
+            assert np.count_nonzero(copy) == 12 * 60 - max(0, 12 - shift) * 60  # only over the scene
+    assert fronts > 5 and behinds > 5
+    # a view without anyone tall enough is returned as it was
+    small = _frame([(40, 20, 44, 26)])
+    out_rgb, out_seg = paste_clone(small.obs["rgb"][0], small.obs["segmentation"][0], np.random.default_rng(0))
+    assert np.array_equal(out_seg, small.obs["segmentation"][0]) and np.array_equal(out_rgb, small.obs["rgb"][0])
+
+
+def test_pasting_adds_the_copies_to_the_detector_targets() -> None:
+    frames = [_frame([(40, 20, 52, 80)]) for _ in range(5)]
+    _, plain = build_detection_set(frames)
+    _, pasted = build_detection_set(frames, paste=1.0, rng=np.random.default_rng(0))
+    assert plain["mask"].sum() == 20 and pasted["mask"].sum() == 40  # one more centre in every view
+    with pytest.raises(ValueError, match="rng"):
+        build_detection_set(frames, paste=0.5)
+    with pytest.raises(ValueError, match="paste must be in"):
+        build_detection_set(frames, paste=1.5, rng=np.random.default_rng(0))
 
 
 def test_token_noise_keeps_attribute_words_and_inserts_unknowns() -> None:

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from comatrack.contract import VIEWS
+from comatrack.contract import SEG_PERSON_BASE, SEG_ROBOT_BASE, VIEWS
 from comatrack.learning.perception_data import read_frame_cache, write_frame_cache
 from comatrack.perception.language import COLOURS, tokenize
 from comatrack.perception.common import box_iou
@@ -82,6 +82,9 @@ class TrainArgs:
     """optimiser steps of the crop/text encoders"""
     batch: int = 32
     """detector batch size (views)"""
+    paste: float = 0.0
+    """share of the detector's training views given a look-alike pasted beside one of its people
+    (:func:`paste_clone`; the rendered frames and the cache are unchanged)"""
     giou_weight: float = 1.0
     """weight of the ``1 - GIoU`` box loss at the centre cells, beside the L1 size and offset terms"""
     lr: float = 3e-3
@@ -204,15 +207,53 @@ def detector_targets(boxes: list[tuple[np.ndarray, int]], height: int, width: in
     return {"heat": heat, "size": size, "offset": offset, "mask": mask}
 
 
-def build_detection_set(frames: list, stride: int = STRIDE) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """All views as uint8 images (N, H, W, 3) and stacked targets."""
+def paste_clone(rgb: np.ndarray, seg: np.ndarray, rng: np.random.Generator,
+                min_height: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+    """Copies of one view's ``rgb`` (H, W, 3) and ``seg`` (H, W) with one person at least ``min_height`` px
+    tall pasted a second time, shifted sideways by 0.5-1.1 of its box width: in front of everything half the
+    time (the original is then partly hidden), else only over the scene (behind the people). Look-alikes
+    side by side or half behind one another, as AT's clones stand, where the detector put one box between
+    two people; the copy gets its own segmentation id, so the boxes come from the masks as before.
+    Unchanged copies when no person qualifies."""
+    rgb, seg = rgb.copy(), seg.copy()
+    people = [(sid, box) for sid, box, _ in mask_boxes(seg, 4)
+              if seg_label(sid) == "person" and box[3] - box[1] >= min_height]
+    if not people:
+        return rgb, seg
+    sid, box = people[int(rng.integers(len(people)))]
+    shift = int(round(rng.choice([-1.0, 1.0]) * rng.uniform(0.5, 1.1) * (box[2] - box[0]))) or 1
+    in_front = rng.random() < 0.5
+    ys, xs = np.nonzero(seg == sid)
+    to = xs + shift
+    keep = (to >= 0) & (to < seg.shape[1])
+    ys, xs, to = ys[keep], xs[keep], to[keep]
+    if not in_front:
+        behind = seg[ys, to] < SEG_PERSON_BASE
+        ys, xs, to = ys[behind], xs[behind], to[behind]
+    person_ids = seg[(seg >= SEG_PERSON_BASE) & (seg < SEG_ROBOT_BASE)]
+    rgb[ys, to] = rgb[ys, xs].copy()
+    seg[ys, to] = int(person_ids.max()) + 1
+    return rgb, seg
+
+
+def build_detection_set(frames: list, stride: int = STRIDE, paste: float = 0.0,
+                        rng: np.random.Generator | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """All views as uint8 images (N, H, W, 3) and stacked targets; ``paste``: the share of views given a
+    :func:`paste_clone` (drawn with ``rng``)."""
+    if not 0.0 <= paste <= 1.0:
+        raise ValueError(f"paste must be in [0, 1], got {paste}")
+    if paste and rng is None:
+        raise ValueError("paste > 0 needs an rng")
     images, targets = [], []
     for frame in frames:
         rgb, seg = frame.obs["rgb"], frame.obs["segmentation"]
         for v in range(len(VIEWS)):
-            boxes = [(box, CLASSES.index(seg_label(sid))) for sid, box, _ in mask_boxes(seg[v], 4)
+            image, mask = rgb[v], seg[v]
+            if paste and rng.random() < paste:
+                image, mask = paste_clone(image, mask, rng)
+            boxes = [(box, CLASSES.index(seg_label(sid))) for sid, box, _ in mask_boxes(mask, 4)
                      if seg_label(sid) is not None and box[3] - box[1] >= 3]
-            images.append(rgb[v])
+            images.append(image)
             targets.append(detector_targets(boxes, rgb.shape[1], rgb.shape[2], stride))
     stacked = {k: np.stack([t[k] for t in targets]) for k in targets[0]}
     return np.stack(images), stacked
@@ -565,7 +606,7 @@ def train(args: TrainArgs, log=print) -> dict:
         worker = multiprocessing.get_context("spawn").Process(
             target=_encoder_worker, args=(args, str(Path(tmp.name) / "encoders.pt")))
         worker.start()
-    images, targets = build_detection_set(frames, args.stride)
+    images, targets = build_detection_set(frames, args.stride, args.paste, np.random.default_rng([args.seed, 2]))
     crops = None if worker is not None else build_crop_set(frames, args.min_height)
     del frames
     log(f"{len(images)} views")
