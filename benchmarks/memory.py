@@ -4,7 +4,10 @@ Timing (default): plays one synthetic stream (ten look-alike walkers around a ro
 opponent robot) through each memory and prints the median and 90th-percentile wall time of ``update``
 (goal: <= 1 ms on one core). Run ``taskset -c 0 python benchmarks/memory.py [--steps 600] [--repeats 5]``.
 
-Identity (``--sim SUITE``): drives ``--episodes`` episodes of a split with the privileged expert, records
+Identity (``--sim SUITE``): drives ``--episodes`` episodes of a split with the privileged expert (or, with
+``--drive POLICY``, with that policy: its own stages' detections are recorded, and ``kalman``'s replay with
+its memory settings is the policy's closed-loop identity, ``--against`` a counterfactual on the same
+inputs), records
 what the detector (``--detector oracle|classical|cnn``), embedder (``--embedder``, default hsv) and grounder
 (``--grounder``, default keyword; the learned pipeline's are ``cnn`` and ``text``) report each step
 with :class:`comatrack.memory.evaluation.EpisodeRecorder` (ground truth from the oracle's ``seg_id`` or,
@@ -84,8 +87,10 @@ def box_identity(segmentation, det, min_share: float = 0.2):
 
 
 def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_steps: int | None = None,
-               embedder_name: str = "hsv", grounder_name: str = "keyword"):
-    """Expert-driven simulator episodes recorded as memory-evaluation episodes (imports sim lazily)."""
+               embedder_name: str = "hsv", grounder_name: str = "keyword", drive: str | None = None):
+    """Simulator episodes recorded as memory-evaluation episodes (imports sim lazily): driven by the
+    privileged expert, or with ``drive`` (a policy name or config path) by that policy, recording the
+    detections and scores its own stages gave its memory (then ``detector_name`` and the others are unused)."""
     import comatrack.perception  # noqa: F401  (registers the perception stages)
     from comatrack.contract import Observation
     from comatrack.geometry import world_to_body
@@ -93,26 +98,37 @@ def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_st
     from comatrack.sim.env import TrackEnv
 
     env = TrackEnv(suite=suite, split=split, observe_segmentation=True, episode_count=episodes, max_steps=max_steps)
-    expert = env.expert()
-    detector, embedder = build("detector", detector_name), build("embedder", embedder_name)
-    grounder = build("grounder", grounder_name)
+    if drive is None:
+        driver = env.expert()
+        detector, embedder = build("detector", detector_name), build("embedder", embedder_name)
+        grounder = build("grounder", grounder_name)
+    else:
+        from comatrack.policy import load_policy
+
+        driver = load_policy(drive)
+        detector_name = driver.config.detector.name
     out = []
     for index in range(episodes):
         obs, info = env.reset(options={"episode_index": index})
-        expert.reset()
+        driver.reset()
         recorder = EpisodeRecorder(info["target_seg_id"])
         while True:
             o = Observation.from_dict(obs)
-            raw = detector.detect(o)
-            dets = embedder.embed(o, [d for d in raw if d.box is not None]) + [d for d in raw if d.box is None]
-            scores = grounder.score(o.instruction, o, dets)
+            if drive is None:
+                raw = detector.detect(o)
+                dets = embedder.embed(o, [d for d in raw if d.box is not None]) + [d for d in raw if d.box is None]
+                scores = grounder.score(o.instruction, o, dets)
+                action = driver(obs, info)
+            else:  # what the policy's memory was given this step (nothing on a safe stop)
+                action = driver(obs, info)
+                dets, scores = list(driver.last_debug.detections), np.asarray(driver.last_debug.grounding, float)
             target_xy = world_to_body(np.asarray(info["target_pose"])[:2], info["robot_pose"])
             people = {p["seg_id"]: world_to_body(np.asarray(p["position"])[:2], info["robot_pose"])
                       for p in info["people"]}
             if detector_name != "oracle":  # identity by the pixels under the box, not by the floor point
                 dets = [replace(d, extra={**d.extra, "seg_id": box_identity(o.segmentation, d)}) for d in dets]
             recorder.add(dets, scores, o.odometry, target_xy, people_xy=people, key="seg_id")
-            obs, _, terminated, truncated, info = env.step(expert(obs, info))
+            obs, _, terminated, truncated, info = env.step(action)
             if terminated or truncated:
                 break
         out.append(recorder.episode())
@@ -144,14 +160,15 @@ def print_slips(episodes, per_episode: bool) -> None:
 def sim_identity(args: argparse.Namespace) -> None:
     from comatrack.memory.evaluation import evaluate_memory, load_episodes, relabel, save_episodes
 
-    source = f"{args.sim}/{args.split}, detector {args.detector}, embedder {args.embedder}, grounder {args.grounder}"
+    source = (f"{args.sim}/{args.split}, driven by {args.drive} (its own stages)" if args.drive else
+              f"{args.sim}/{args.split}, detector {args.detector}, embedder {args.embedder}, grounder {args.grounder}")
     if args.cache and os.path.exists(args.cache):
         episodes = load_episodes(args.cache)[: args.episodes]
         source = f"the recording {args.cache}"  # the flags need not match what it was recorded with
         print(f"loaded {len(episodes)} recorded episodes from {args.cache}")
     else:
         episodes = record_sim(args.sim, args.split, args.detector, args.episodes, args.max_steps,
-                              args.embedder, args.grounder)
+                              args.embedder, args.grounder, args.drive)
         if args.cache:
             save_episodes(args.cache, episodes)
             print(f"saved the recorded episodes to {args.cache}")
@@ -161,8 +178,15 @@ def sim_identity(args: argparse.Namespace) -> None:
                     for ep in episodes])
     print(f"{source}, {len(episodes)} episodes "
           f"(target detected on {seen:.1%} of steps, episode mean):")
+    # driven by a policy, its own memory settings, so that the kalman replay is what it did in closed loop
+    kalman = {}
+    if args.drive:
+        from comatrack.policy import load_policy
+
+        spec = load_policy(args.drive).config.memory
+        kalman = dict(spec.params) if spec is not None and spec.name == "kalman" else {}
     for name in ("kalman", "none"):
-        summary, per = evaluate_memory(build("memory", name), episodes)
+        summary, per = evaluate_memory(build("memory", name, **(kalman if name == "kalman" else {})), episodes)
         print("  " + summary.row(name))
         if args.per_episode:
             for k, m in enumerate(per):
@@ -174,7 +198,7 @@ def sim_identity(args: argparse.Namespace) -> None:
             print(f"    steps on the target, 95 % interval over episodes: [{low:.1%}, {high:.1%}]")
     if args.against:
         overrides = parse_overrides(args.against)
-        _, per = evaluate_memory(build("memory", "kalman", **overrides), episodes)
+        _, per = evaluate_memory(build("memory", "kalman", **{**kalman, **overrides}), episodes)
         print("  " + paired_comparison(base, [m.correct_fraction for m in per], args.against))
     if args.slips:
         print_slips(episodes, args.per_episode)
@@ -234,6 +258,9 @@ def main() -> None:
                         "else recorded and saved there")
     parser.add_argument("--radius", type=float, default=None, help="relabel non-oracle detections to true people "
                         "within this radius (m) (default: the recording's 0.6 m)")
+    parser.add_argument("--drive", default=None, help="drive the --sim episodes with this policy (preset or config "
+                        "file) instead of the expert, recording what its own stages gave its memory: kalman's "
+                        "replay (with the policy's memory settings) is then its closed-loop identity")
     parser.add_argument("--per-episode", action="store_true", help="print each episode's --sim metrics")
     parser.add_argument("--against", default="", help="also replay kalman with these parameters (key=value,...) "
                         "and compare it episode by episode with the default (with --sim)")

@@ -1,4 +1,5 @@
-"""``benchmarks/memory.py``'s episode-by-episode comparison of two memory configurations."""
+"""``benchmarks/memory.py``: the episode-by-episode comparison of two memory configurations, and recordings
+driven by a policy."""
 
 import importlib.util
 import sys
@@ -33,3 +34,30 @@ def test_overrides_are_read_as_json_and_bad_items_stop_the_run() -> None:
         {"rescue_distance": 0, "cascade": False, "selection": "auto"}
     with pytest.raises(SystemExit, match="key=value"):
         memory_benchmark.parse_overrides("rescue_distance")
+
+
+@pytest.mark.slow
+def test_a_policy_driven_recording_replays_to_the_policys_own_beliefs() -> None:
+    """``--drive``: kalman replayed on what the policy's stages gave its memory is what it did in closed loop."""
+    from comatrack.memory.evaluation import run_memory
+    from comatrack.policy import load_policy
+    from comatrack.registry import build
+    from comatrack.sim.env import TrackEnv
+
+    episode, = memory_benchmark.record_sim("at", "val", "unused", 1, max_steps=25, drive="oracle")
+    env = TrackEnv(suite="at", split="val", observe_segmentation=True, episode_count=1, max_steps=25)
+    policy = load_policy("oracle")
+    obs, info = env.reset(options={"episode_index": 0})
+    policy.reset()
+    closed_loop = []
+    while True:
+        obs, _, terminated, truncated, info = env.step(policy(obs, info))
+        closed_loop.append(policy.last_debug.memory.target)
+        if terminated or truncated:
+            break
+    replayed = run_memory(build("memory", "kalman", **dict(load_policy("oracle").config.memory.params)), episode)
+    assert len(replayed) == len(closed_loop) == len(episode) == 25
+    for live, again in zip(closed_loop, replayed):
+        assert (live is None) == (again.target is None)
+        if live is not None:
+            assert np.allclose(live.position, again.target.position) and live.track_id == again.target.track_id
