@@ -211,9 +211,9 @@ def paste_clone(rgb: np.ndarray, seg: np.ndarray, rng: np.random.Generator,
                 min_height: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
     """Copies of one view's ``rgb`` (H, W, 3) and ``seg`` (H, W) with one person at least ``min_height`` px
     tall pasted a second time, shifted sideways by 0.5-1.1 of its box width: in front of everything half the
-    time (the original is then partly hidden), else only over the scene (behind the people). Look-alikes
-    side by side or half behind one another, as AT's clones stand, where the detector put one box between
-    two people; the copy gets its own segmentation id, so the boxes come from the masks as before.
+    time (the original is then partly hidden), else only over the scene (behind the people): look-alikes
+    side by side or half behind one another, as AT's clones stand, where the shipped detector tends to put
+    one box between the two. The copy gets its own segmentation id, so the boxes come from the masks.
     Unchanged copies when no person qualifies."""
     rgb, seg = rgb.copy(), seg.copy()
     people = [(sid, box) for sid, box, _ in mask_boxes(seg, 4)
