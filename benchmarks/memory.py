@@ -137,13 +137,14 @@ def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_st
     return out
 
 
-def print_slips(episodes, per_episode: bool) -> None:
-    """Where ``kalman``'s lock leaves the true target on each episode, counted by kind (:func:`slips`)."""
+def print_slips(episodes, per_episode: bool, kalman: dict | None = None) -> None:
+    """Where ``kalman``'s lock (with the parameters ``kalman``) leaves the true target on each episode,
+    counted by kind (:func:`slips`)."""
     from collections import Counter
 
     from comatrack.memory.evaluation import SLIP_KINDS, evaluate, run_memory, slips
 
-    memory = build("memory", "kalman")
+    memory = build("memory", "kalman", **(kalman or {}))
     counts: Counter[str] = Counter()
     for k, ep in enumerate(episodes):
         outputs = run_memory(memory, ep)
@@ -201,7 +202,7 @@ def sim_identity(args: argparse.Namespace) -> None:
         _, per = evaluate_memory(build("memory", "kalman", **{**kalman, **overrides}), episodes)
         print("  " + paired_comparison(base, [m.correct_fraction for m in per], args.against))
     if args.slips:
-        print_slips(episodes, args.per_episode)
+        print_slips(episodes, args.per_episode, kalman)
 
 
 def bootstrap_interval(values: np.ndarray, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
