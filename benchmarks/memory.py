@@ -114,13 +114,12 @@ def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_st
         recorder = EpisodeRecorder(info["target_seg_id"])
         while True:
             o = Observation.from_dict(obs)
+            action = driver(obs, info)
             if drive is None:
                 raw = detector.detect(o)
                 dets = embedder.embed(o, [d for d in raw if d.box is not None]) + [d for d in raw if d.box is None]
                 scores = grounder.score(o.instruction, o, dets)
-                action = driver(obs, info)
             else:  # what the policy's memory was given this step (nothing on a safe stop)
-                action = driver(obs, info)
                 dets, scores = list(driver.last_debug.detections), np.asarray(driver.last_debug.grounding, float)
             target_xy = world_to_body(np.asarray(info["target_pose"])[:2], info["robot_pose"])
             people = {p["seg_id"]: world_to_body(np.asarray(p["position"])[:2], info["robot_pose"])
@@ -182,9 +181,9 @@ def sim_identity(args: argparse.Namespace) -> None:
     # driven by a policy, its own memory settings, so that the kalman replay is what it did in closed loop
     kalman = {}
     if args.drive:
-        from comatrack.policy import load_policy
+        from comatrack.policy import load_policy_config
 
-        spec = load_policy(args.drive).config.memory
+        spec = load_policy_config(args.drive).memory
         kalman = dict(spec.params) if spec is not None and spec.name == "kalman" else {}
     for name in ("kalman", "none"):
         summary, per = evaluate_memory(build("memory", name, **(kalman if name == "kalman" else {})), episodes)

@@ -296,12 +296,19 @@ class TrackingPolicy:
         return action
 
 
+def load_policy_config(spec: str) -> PolicyConfig:
+    """A :class:`PolicyConfig` from a preset name or a JSON/YAML config path (nothing is built)."""
+    if spec in PRESETS:
+        return preset(spec)
+    if Path(spec).exists():
+        return PolicyConfig.from_file(spec)
+    raise KeyError(f"unknown policy {spec!r}: not a preset ({', '.join(sorted(PRESETS))}) nor a config file")
+
+
 def load_policy(spec: str, overrides: Sequence[str] = ()) -> TrackingPolicy:
     """A policy from a preset name or a JSON/YAML config path, with ``slot=name`` overrides."""
-    config = preset(spec) if spec in PRESETS else PolicyConfig.from_file(spec) if Path(spec).exists() else None
-    if config is None:
-        raise KeyError(f"unknown policy {spec!r}: not a preset ({', '.join(sorted(PRESETS))}) nor a config file")
-    return TrackingPolicy(config.with_overrides(overrides))
+    return TrackingPolicy(load_policy_config(spec).with_overrides(overrides))
 
 
-__all__ = ["TrackingPolicy", "PolicyConfig", "StageSpec", "PRESETS", "DebugRecord", "load_policy", "preset"]
+__all__ = ["TrackingPolicy", "PolicyConfig", "StageSpec", "PRESETS", "DebugRecord", "load_policy",
+           "load_policy_config", "preset"]

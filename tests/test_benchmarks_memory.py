@@ -40,7 +40,7 @@ def test_overrides_are_read_as_json_and_bad_items_stop_the_run() -> None:
 def test_a_policy_driven_recording_replays_to_the_policys_own_beliefs() -> None:
     """``--drive``: kalman replayed on what the policy's stages gave its memory is what it did in closed loop."""
     from comatrack.memory.evaluation import run_memory
-    from comatrack.policy import load_policy
+    from comatrack.policy import load_policy, preset
     from comatrack.registry import build
     from comatrack.sim.env import TrackEnv
 
@@ -55,7 +55,7 @@ def test_a_policy_driven_recording_replays_to_the_policys_own_beliefs() -> None:
         closed_loop.append(policy.last_debug.memory.target)
         if terminated or truncated:
             break
-    replayed = run_memory(build("memory", "kalman", **dict(load_policy("oracle").config.memory.params)), episode)
+    replayed = run_memory(build("memory", "kalman", **dict(preset("oracle").memory.params)), episode)
     assert len(replayed) == len(closed_loop) == len(episode) == 25
     for live, again in zip(closed_loop, replayed):
         assert (live is None) == (again.target is None)

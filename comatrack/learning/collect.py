@@ -39,7 +39,7 @@ from comatrack.contract import N_WAYPOINTS, ProposerInput
 from comatrack.geometry import world_to_body
 from comatrack.planning.condition import ConditionConfig, condition_dim, encode_condition
 from comatrack.planning.kinematics import hold_waypoints
-from comatrack.policy import TrackingPolicy, load_policy, preset
+from comatrack.policy import TrackingPolicy, load_policy, load_policy_config
 
 MANIFEST = "manifest.json"
 FORMAT = "comatrack.flow_dataset/1"
@@ -123,17 +123,6 @@ def _collection_policy(args: CollectArgs) -> tuple[TrackingPolicy, RecordingProp
     config = load_policy_config(args.perception)
     recorder = RecordingProposer()
     return TrackingPolicy(config, stages={"proposer": recorder, "safety": registry.build("safety", "none")}), recorder
-
-
-def load_policy_config(spec: str):
-    """A :class:`~comatrack.policy.PolicyConfig` from a preset name or a JSON/YAML file."""
-    from comatrack.policy import PRESETS, PolicyConfig
-
-    if spec in PRESETS:
-        return preset(spec)
-    if Path(spec).exists():
-        return PolicyConfig.from_file(spec)
-    raise KeyError(f"unknown policy {spec!r}: not a preset ({', '.join(sorted(PRESETS))}) nor a config file")
 
 
 class _ShardWriter:

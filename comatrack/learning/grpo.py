@@ -242,7 +242,7 @@ def _seed(*parts: int) -> int:
 
 def _policy(args: GRPOArgs) -> TrackingPolicy:
     """The pipeline of ``args.policy`` with its proposer loaded from ``args.init``."""
-    from comatrack.learning.collect import load_policy_config
+    from comatrack.policy import load_policy_config
 
     config = load_policy_config(args.policy)
     if config.proposer is None or config.proposer.name != "flow":

@@ -231,7 +231,7 @@ def paste_clone(rgb: np.ndarray, seg: np.ndarray, rng: np.random.Generator,
         behind = seg[ys, to] < SEG_PERSON_BASE
         ys, xs, to = ys[behind], xs[behind], to[behind]
     person_ids = seg[(seg >= SEG_PERSON_BASE) & (seg < SEG_ROBOT_BASE)]
-    rgb[ys, to] = rgb[ys, xs].copy()
+    rgb[ys, to] = rgb[ys, xs]  # the right side is gathered (a copy) before it is written
     seg[ys, to] = int(person_ids.max()) + 1
     return rgb, seg
 
