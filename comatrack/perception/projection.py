@@ -143,16 +143,35 @@ class LidarRefiner:
     def refine(self, floor_xy: np.ndarray, floor_cov: np.ndarray, bearing: tuple[float, float],
                ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
         """``(floor_xy (2,), floor_cov (2, 2), refined)`` using lidar rays (N,) inside ``bearing``."""
+        surface = self.surface(floor_xy, floor_cov, bearing, ranges, angles, valid)
+        if surface is None:
+            return floor_xy, floor_cov, False
+        return (*self.surface_point(surface, bearing[1], ranges, angles, valid), True)
+
+    def surface_point(self, surface: np.ndarray, half_width: float, ranges: np.ndarray, angles: np.ndarray,
+                      valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Centre (2,) and covariance (2, 2) of the body whose :meth:`surface` (N,) bool is given, for a box
+        ``half_width`` (rad) wide."""
+        if self.cluster_gap > 0:
+            # the centre comes from the whole body, so its spread stays the box's: a sigma from the grown
+            # span would inflate the MPC's keep-out disc around a robot it already locates well
+            surface = self._grow(surface, ranges, angles, valid)
+        return self.body_point(ranges[surface], angles[surface], half_width)
+
+    def surface(self, floor_xy: np.ndarray, floor_cov: np.ndarray, bearing: tuple[float, float],
+                ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray) -> np.ndarray | None:
+        """Mask (N,) of the rays that strike the object's surface (see the class docstring), or ``None``
+        when no valid ray inside ``bearing`` lies within the window of the image estimate."""
         centre, half = bearing
         inside = valid & (np.abs(wrap_angle(angles - centre)) <= max(half, 1e-3))
         if not np.any(inside):
-            return floor_xy, floor_cov, False
+            return None
         expected = float(np.linalg.norm(floor_xy))
         radial_sigma = float(np.sqrt(max(np.trace(floor_cov), 1e-6)))
         window = max(self.window, 3.0 * radial_sigma)
         candidates = inside & (np.abs(ranges - expected) <= window)
         if not np.any(candidates):
-            return floor_xy, floor_cov, False
+            return None
         depth = 2.0 * self.body_radius
         order = np.flatnonzero(candidates)
         order = order[np.argsort(ranges[order])]
@@ -163,24 +182,25 @@ class LidarRefiner:
             body = surfaces[int(np.argmin(miss))]  # the nearest surface contradicts a confident image estimate
         surface = np.zeros_like(candidates)
         surface[body[ranges[body] <= ranges[body[0]] + depth]] = True
-        if self.cluster_gap > 0:
-            # the centre comes from the whole body, so its spread stays the box's: a sigma from the grown
-            # span would inflate the MPC's keep-out disc around a robot it already locates well
-            surface = self._grow(surface, ranges, angles, valid)
-        angle = _mean_bearing(angles[surface])
-        distance = float(np.mean(ranges[surface])) + self.body_radius
+        return surface
+
+    def body_point(self, ranges: np.ndarray, angles: np.ndarray, half_width: float) -> tuple[np.ndarray, np.ndarray]:
+        """Centre (2,) and covariance (2, 2) of a body whose surface the rays (K,) strike: ``body_radius``
+        behind their mean range, at their mean bearing; tangential spread from the box's ``half_width`` (rad)."""
+        angle = mean_bearing(angles)
+        distance = float(np.mean(ranges)) + self.body_radius
         direction = np.array([np.cos(angle), np.sin(angle)])
         normal = np.array([-direction[1], direction[0]])
-        tangential_sigma = max(distance * max(half, 0.01) * 0.5, 0.02)
+        tangential_sigma = max(distance * max(half_width, 0.01) * 0.5, 0.02)
         cov = (self.range_sigma ** 2) * np.outer(direction, direction) + tangential_sigma ** 2 * np.outer(normal, normal)
-        return distance * direction, cov, True
+        return distance * direction, cov
 
     def _grow(self, surface: np.ndarray, ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """The surface (N,) bool extended outward in bearing, one neighbouring ray at a time on alternate
         sides, while each new return lies within ``cluster_gap`` in range of the last one on its side and
         the whole stays within ``cluster_extent`` end to end."""
         # rays in order of bearing about the surface
-        order = np.argsort(wrap_angle(angles - _mean_bearing(angles[surface])), kind="stable")
+        order = np.argsort(wrap_angle(angles - mean_bearing(angles[surface])), kind="stable")
         inside = np.flatnonzero(surface[order])
         ends = [int(inside[0]), int(inside[-1])]
         points = ranges[:, None] * np.column_stack([np.cos(angles), np.sin(angles)])
@@ -204,7 +224,7 @@ class LidarRefiner:
         return grown
 
 
-def _mean_bearing(angles: np.ndarray) -> float:
+def mean_bearing(angles: np.ndarray) -> float:
     """Circular mean (rad) of bearings (N,) rad."""
     return float(np.arctan2(np.mean(np.sin(angles)), np.mean(np.cos(angles))))
 
