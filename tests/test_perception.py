@@ -321,6 +321,24 @@ def test_lidar_clusters_split_at_range_jumps() -> None:
     assert not widths[1][1]  # the wall behind stands in front of nothing
 
 
+def test_lidar_clusters_can_break_on_range_alone() -> None:
+    """A person and one 0.25 m behind, side by side in bearing: 0.26 m apart point to point, one cluster
+    with the default ``jump``; two with ``range_jump``, which also keeps a far body's sparse rays together."""
+    angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    ranges = np.full(360, 8.0)
+    ranges[(angles > 0.0) & (angles < 0.1)] = 4.0
+    ranges[(angles >= 0.1) & (angles < 0.2)] = 4.25
+    valid = ranges < 7.9
+    assert len([c for c, _ in cluster_scan(ranges, angles, valid) if c.width < 1.0]) == 1
+    bodies = sorted(len(c.indices) for c, _ in cluster_scan(ranges, angles, valid, range_jump=0.15) if c.width < 1.0)
+    assert bodies == [int(np.sum((angles > 0.0) & (angles < 0.1))), int(np.sum((angles >= 0.1) & (angles < 0.2)))]
+    sparse = np.linspace(-np.pi, np.pi, 120, endpoint=False)  # 3 degrees: 0.31 m between rays at 6 m
+    far = np.where(np.abs(sparse - 0.5) < 0.06, 6.0, 9.0)
+    assert all(len(c.indices) == 1 for c, _ in cluster_scan(far, sparse, far < 8.9) if c.width < 1.0)
+    (body,) = [c for c, _ in cluster_scan(far, sparse, far < 8.9, range_jump=0.15) if c.width < 1.0]
+    assert len(body.indices) == int(np.sum(np.abs(sparse - 0.5) < 0.06)) > 1
+
+
 def test_lidar_clusters_wrap_round_and_a_no_return_neighbour_counts_as_behind() -> None:
     angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
     ranges = np.full(360, 8.0)

@@ -44,7 +44,7 @@ class LidarCluster:
 
 def cluster_scan(ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray, jump: float = 0.3,
                  min_separation: float = 0.2, known: np.ndarray | None = None,
-                 both_sides: bool = False) -> list[tuple[LidarCluster, bool]]:
+                 both_sides: bool = False, range_jump: float | None = None) -> list[tuple[LidarCluster, bool]]:
     """Clusters of a scan and whether each stands in front of its neighbours by ``min_separation``: of at
     least one (default) or, with ``both_sides``, of both, where a neighbour much nearer (an occluder,
     ``3 * min_separation``) also counts, since the body is then only half visible.
@@ -52,7 +52,8 @@ def cluster_scan(ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray, jump
     ``valid`` marks rays that hit something; ``known`` (default: all finite rays) marks rays whose reading
     can be trusted at all: a known ray that is not valid read "no return" (far away), an unknown one (NaN)
     is skipped as if absent. In angle order, a cluster breaks at a no-return ray or where consecutive hits
-    are more than ``jump`` m apart; the scan is circular, so a cluster may wrap around +-pi.
+    are more than ``jump`` m apart (with ``range_jump``, where their ranges differ by more than that, m,
+    however far apart the rays are across); the scan is circular, so a cluster may wrap around +-pi.
     """
     known = np.isfinite(ranges) & np.isfinite(angles) if known is None else known
     keep = np.nonzero(known | valid)[0]
@@ -62,8 +63,12 @@ def cluster_scan(ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray, jump
     if n == 0 or not np.any(ok):
         return []
     pts = np.column_stack([np.where(ok, r, 0.0) * np.cos(a), np.where(ok, r, 0.0) * np.sin(a)])
-    gap = pts - np.concatenate([pts[1:], pts[:1]])  # to the next ray, wrapping round
-    link = ok & np.concatenate([ok[1:], ok[:1]]) & (np.sqrt(gap[:, 0] ** 2 + gap[:, 1] ** 2) <= jump)  # i joins i+1
+    if range_jump is None:
+        gap = pts - np.concatenate([pts[1:], pts[:1]])  # to the next ray, wrapping round
+        near = np.sqrt(gap[:, 0] ** 2 + gap[:, 1] ** 2) <= jump
+    else:
+        near = np.abs(r - np.concatenate([r[1:], r[:1]])) <= range_jump
+    link = ok & np.concatenate([ok[1:], ok[:1]]) & near  # i joins i+1
     if np.all(link):
         return []  # one closed contour (a round room): no object in front of anything
     start = int(np.nonzero(~link)[0][0] + 1) % n  # first ray after a break
