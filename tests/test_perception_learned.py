@@ -328,3 +328,22 @@ def test_training_runs_deterministically_with_tiny_budget(tmp_path: Path) -> Non
     loaded = CNNDetector(checkpoint=str(tmp_path / "a.pt"))
     assert loaded.threshold == first["config"]["threshold"]
     assert isinstance(loaded.detect(render(SyntheticScene())), list)
+
+
+def test_split_bodies_finds_a_look_alike_half_behind_the_target() -> None:
+    """AT val episode 3, steps 40-48: a clone (seg id 1001) steps out from behind the target; the CNN
+    boxes the two as one, between them, and the lidar gives each its own detection and box."""
+    data = pytest.importorskip("comatrack.learning.perception_data")
+    frames = [f for f in data.collect("at", "val", [3], every=4, steps=48, seed=0) if f.step >= 40]
+    plain, split = CNNDetector(split_bodies=False), CNNDetector()
+    for frame in frames:
+        clone = frame.people[1001]["xy"]
+
+        def nearest(detections):
+            return min(float(np.linalg.norm(d.floor_xy - clone)) for d in detections
+                       if d.label == "person" and d.floor_xy is not None)
+
+        found = split.detect(frame.observation)
+        assert nearest(plain.detect(frame.observation)) > 0.2 and nearest(found) < 0.1
+        parts = [d for d in found if d.extra.get("split")]
+        assert len(parts) >= 2 and len({tuple(d.box) for d in parts}) == len(parts)

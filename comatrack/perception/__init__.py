@@ -6,6 +6,7 @@ stages load their checkpoint (``perception/data/perception_cnn.pt``) when constr
 """
 
 from .appearance import ColourNamer, HSVEmbedder, HSVEmbedderConfig
+from .bodies import BodySplitter
 from .classical import ClassicalDetector, ClassicalDetectorConfig
 from .common import PerceptionInputError
 from .grounding import KeywordGrounder, KeywordGrounderConfig
@@ -15,7 +16,7 @@ from .oracle import OracleDetector, OracleDetectorConfig
 from .projection import LidarRefiner, box_floor_point, floor_point, fuse_views
 
 __all__ = [
-    "Attributes", "CNNDetector", "CNNDetectorConfig", "CNNEmbedder", "CNNEmbedderConfig", "TextGrounder",
+    "Attributes", "BodySplitter", "CNNDetector", "CNNDetectorConfig", "CNNEmbedder", "CNNEmbedderConfig", "TextGrounder",
     "TextGrounderConfig", "ClassicalDetector", "ClassicalDetectorConfig", "ColourNamer", "HSVEmbedder",
     "HSVEmbedderConfig", "KeywordGrounder", "KeywordGrounderConfig", "LidarRefiner", "OracleDetector",
     "OracleDetectorConfig", "PerceptionInputError", "box_floor_point", "floor_point", "fuse_views",

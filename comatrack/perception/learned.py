@@ -19,11 +19,12 @@ import torch
 from comatrack.contract import VIEWS, Detection, Observation
 from comatrack.registry import register
 
+from .bodies import BodySplitter, locate_bodies
 from .common import check_cameras, check_images, clean_lidar, detection_image, make_config, require
 from .language import parse_instruction
 from .networks import (CLASSES, CropEncoder, DetectorNet, TextEncoder, Vocabulary, crop_batch, decode,
                        fuse_batchnorm)
-from .projection import NOMINAL_HEIGHT, fuse_views, locate, refiners_by_label
+from .projection import NOMINAL_HEIGHT, fuse_views, refiners_by_label
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "data" / "perception_cnn.pt"
 
@@ -80,7 +81,9 @@ class CNNDetectorConfig:
     (m): a robot's (half the width of the robot dog's body, which the lidar mostly strikes from the side);
     ``robot_cluster_gap`` (m): a robot's lidar surface grows past its box while neighbouring returns are
     this close in range (0: only the rays inside the box; see :class:`~.projection.LidarRefiner`);
-    ``pixel_sigma`` (px): box-edge noise; ``robot_height`` (m); ``robots``."""
+    ``pixel_sigma`` (px): box-edge noise; ``robot_height`` (m); ``robots``; ``split_bodies``: a person box
+    whose lidar surface strikes two bodies gives one detection per body, and a second detection of one
+    body in a view is dropped (:class:`~.bodies.BodySplitter`; needs ``use_lidar``)."""
 
     checkpoint: str = str(DEFAULT_CHECKPOINT)
     threshold: float | None = None
@@ -92,6 +95,7 @@ class CNNDetectorConfig:
     pixel_sigma: float = 1.0
     robot_height: float = 0.4
     robots: bool = True
+    split_bodies: bool = True
 
     def __post_init__(self) -> None:
         require(self.threshold is None or 0.0 < self.threshold < 1.0, "threshold", "must be in (0, 1) or None")
@@ -113,6 +117,7 @@ class CNNDetector:
         self.threshold = self.models.threshold if self.config.threshold is None else self.config.threshold
         self._refiners = refiners_by_label(self.config.body_radius, self.config.robot_body_radius,
                                            self.config.robot_cluster_gap)
+        self._splitter = BodySplitter() if self.config.split_bodies else None
 
     def detect(self, observation: Observation) -> list[Detection]:
         check_cameras(observation)
@@ -123,9 +128,12 @@ class CNNDetector:
         with torch.inference_mode():
             heat, size, offset = self.models.detector(x)
         lidar = clean_lidar(observation) if c.use_lidar else None
+        splitter = self._splitter if lidar is not None else None
+        bodies = splitter.bodies(*lidar) if splitter is not None else None
         detections = []
         for view, found in zip(VIEWS, decode(heat, size, offset, self.threshold, stride=self.models.detector.stride)):
             camera = observation.cameras[view]
+            in_view = []
             for box, score, cls in found:
                 label = CLASSES[cls]
                 if label == "robot" and not c.robots:
@@ -134,9 +142,13 @@ class CNNDetector:
                 if box[2] - box[0] < 1 or box[3] - box[1] < 1:
                     continue
                 height = NOMINAL_HEIGHT if label == "person" else c.robot_height
-                xy, cov, refined = locate(camera, box, lidar, self._refiners[label], c.pixel_sigma, height)
-                detections.append(Detection(view=view, box=box, score=score, label=label, floor_xy=xy,
-                                            floor_cov=cov, extra={"lidar": refined}))
+                body_splitter = splitter if label == "person" else None
+                for body_box, xy, cov, refined, split in locate_bodies(camera, box, lidar, self._refiners[label],
+                                                                        body_splitter, bodies, c.pixel_sigma, height):
+                    extra = {"lidar": refined, "split": True} if split else {"lidar": refined}
+                    in_view.append(Detection(view=view, box=body_box, score=score, label=label, floor_xy=xy,
+                                             floor_cov=cov, extra=extra))
+            detections += splitter.drop_duplicates(in_view) if splitter is not None else in_view
         return fuse_views(detections, c.fuse_distance)
 
 
