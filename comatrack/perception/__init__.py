@@ -16,9 +16,9 @@ from .oracle import OracleDetector, OracleDetectorConfig
 from .projection import LidarRefiner, box_floor_point, floor_point, fuse_views
 
 __all__ = [
-    "Attributes", "BodySplitter", "CNNDetector", "CNNDetectorConfig", "CNNEmbedder", "CNNEmbedderConfig", "TextGrounder",
-    "TextGrounderConfig", "ClassicalDetector", "ClassicalDetectorConfig", "ColourNamer", "HSVEmbedder",
-    "HSVEmbedderConfig", "KeywordGrounder", "KeywordGrounderConfig", "LidarRefiner", "OracleDetector",
-    "OracleDetectorConfig", "PerceptionInputError", "box_floor_point", "floor_point", "fuse_views",
-    "parse_instruction",
+    "Attributes", "BodySplitter", "CNNDetector", "CNNDetectorConfig", "CNNEmbedder", "CNNEmbedderConfig",
+    "TextGrounder", "TextGrounderConfig", "ClassicalDetector", "ClassicalDetectorConfig", "ColourNamer",
+    "HSVEmbedder", "HSVEmbedderConfig", "KeywordGrounder", "KeywordGrounderConfig", "LidarRefiner",
+    "OracleDetector", "OracleDetectorConfig", "PerceptionInputError", "box_floor_point", "floor_point",
+    "fuse_views", "parse_instruction",
 ]
