@@ -70,6 +70,25 @@ def test_a_box_between_two_touching_people_gives_one_point_on_each() -> None:
         np.testing.assert_array_equal(cov, expected[1])
 
 
+def test_depth_lets_a_box_split_off_someone_farther_behind() -> None:
+    """A look-alike 0.5 m behind the target and beside it: the refiner's surface (0.4 m deep) strikes only
+    the target, so the box splits only when ``depth`` reaches the second body's returns."""
+    target, behind = np.array([2.4, 0.0]), np.array([2.9, 0.3])
+    scene = SyntheticScene(people=(SyntheticPerson(*target), SyntheticPerson(*behind)))
+    camera = make_cameras()["front"]
+    ranges, angles = lidar_scan(scene, n_rays=120)
+    lidar = (ranges, angles, ranges < 9.9)
+    refiner = LidarRefiner(body_radius=0.2)
+    box = cylinder_box(camera, 0.5 * (target + behind), 0.2, 0.0, 1.75)
+    for depth, expected in ((0.0, [target]), (0.8, [target, behind])):
+        splitter = BodySplitter(depth=depth)
+        found = locate_bodies(camera, box, lidar, refiner, splitter, splitter.bodies(*lidar))
+        assert len(found) == len(expected)
+        points = sorted((xy for _, xy, *_ in found), key=lambda xy: xy[1])
+        for xy, person in zip(points, expected):
+            assert np.linalg.norm(xy - person) < 0.12
+
+
 def test_two_detections_of_one_body_in_a_view_keep_the_higher_score() -> None:
     def det(x: float, score: float, label: str = "person", split: bool = False) -> Detection:
         return Detection("front", np.zeros(4), score, label, floor_xy=np.array([x, 0.0]),
@@ -81,7 +100,7 @@ def test_two_detections_of_one_body_in_a_view_keep_the_higher_score() -> None:
 
 
 @pytest.mark.parametrize("param,value", [("jump", 0.0), ("split_width", -1.0), ("structure_width", 0.3),
-                                         ("reach", 0.0), ("duplicate_distance", -0.1)])
+                                         ("reach", 0.0), ("duplicate_distance", -0.1), ("depth", -0.5)])
 def test_invalid_splitter_parameters_raise_naming_the_parameter(param: str, value: float) -> None:
     with pytest.raises(ValueError, match=param):
         BodySplitter(**{param: value})

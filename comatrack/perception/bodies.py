@@ -46,7 +46,9 @@ class BodySplitter:
     (m): runs wider than this are walls or furniture and never split a box; ``reach``: a body counts as
     inside a box when its mean bearing is within ``reach`` times the box's half-width of the box's
     centre; ``duplicate_distance`` (m): a person detection this close to a higher-scoring one of the
-    same view is the same body and is dropped.
+    same view is the same body and is dropped; ``depth`` (m, 0 = off): bodies the box's rays strike up
+    to this much farther than the surface's nearest return count too (someone 0.5 m behind another,
+    showing beside them), not only those of the surface.
     """
 
     jump: float = 0.15
@@ -54,6 +56,7 @@ class BodySplitter:
     structure_width: float = 1.1
     reach: float = 1.5
     duplicate_distance: float = 0.25
+    depth: float = 0.0
 
     def __post_init__(self) -> None:
         require(self.jump > 0, "jump", "must be > 0")
@@ -61,6 +64,7 @@ class BodySplitter:
         require(self.structure_width > self.split_width, "structure_width", "must be > split_width")
         require(self.reach > 0, "reach", "must be > 0")
         require(self.duplicate_distance >= 0, "duplicate_distance", "must be >= 0")
+        require(self.depth >= 0, "depth", "must be >= 0")
 
     def bodies(self, ranges: np.ndarray, angles: np.ndarray, valid: np.ndarray) -> ScanBodies:
         """The person-sized bodies of a scan (N,), walls and furniture left out."""
@@ -85,12 +89,16 @@ class BodySplitter:
               lidar: tuple[np.ndarray, np.ndarray, np.ndarray], bodies: ScanBodies
               ) -> list[tuple[np.ndarray, np.ndarray]]:
         """Floor point (2,) and covariance (2, 2) of each body inside the box when its ``surface`` (N,)
-        bool (:meth:`~.projection.LidarRefiner.surface`) strikes two or more; ``[]`` otherwise."""
+        bool (:meth:`~.projection.LidarRefiner.surface`; with ``depth``, and the rays behind it) strikes
+        two or more; ``[]`` otherwise."""
+        ranges, angles, valid = lidar
+        centre, half = bearing
+        if self.depth > 0:
+            in_box = valid & (np.abs(wrap_angle(angles - centre)) <= half)
+            surface = surface | (in_box & (ranges <= float(ranges[surface].min()) + self.depth))
         struck = np.unique(bodies.body_of[surface])
         if np.sum(struck >= 0) < 2:
             return []
-        ranges, angles, _ = lidar
-        centre, half = bearing
         inside = [rays for rays in (bodies.rays[k] for k in struck if k >= 0)
                   if abs(float(wrap_angle(mean_bearing(angles[rays]) - centre))) <= self.reach * half]
         if len(inside) < 2:

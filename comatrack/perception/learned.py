@@ -83,7 +83,8 @@ class CNNDetectorConfig:
     this close in range (0: only the rays inside the box; see :class:`~.projection.LidarRefiner`);
     ``pixel_sigma`` (px): box-edge noise; ``robot_height`` (m); ``robots``; ``split_bodies``: a person box
     whose lidar surface strikes two bodies gives one detection per body, and a second detection of one
-    body in a view is dropped (:class:`~.bodies.BodySplitter`; needs ``use_lidar``)."""
+    body in a view is dropped (:class:`~.bodies.BodySplitter`; needs ``use_lidar``); ``split_depth`` (m):
+    the splitter's ``depth``."""
 
     checkpoint: str = str(DEFAULT_CHECKPOINT)
     threshold: float | None = None
@@ -96,6 +97,7 @@ class CNNDetectorConfig:
     robot_height: float = 0.4
     robots: bool = True
     split_bodies: bool = True
+    split_depth: float = 0.0
 
     def __post_init__(self) -> None:
         require(self.threshold is None or 0.0 < self.threshold < 1.0, "threshold", "must be in (0, 1) or None")
@@ -105,6 +107,7 @@ class CNNDetectorConfig:
         require(self.robot_cluster_gap >= 0, "robot_cluster_gap", "must be >= 0")
         require(self.pixel_sigma > 0, "pixel_sigma", "must be > 0")
         require(self.robot_height > 0, "robot_height", "must be > 0")
+        require(self.split_depth >= 0, "split_depth", "must be >= 0")
 
 
 @register("detector", "cnn")
@@ -117,7 +120,7 @@ class CNNDetector:
         self.threshold = self.models.threshold if self.config.threshold is None else self.config.threshold
         self._refiners = refiners_by_label(self.config.body_radius, self.config.robot_body_radius,
                                            self.config.robot_cluster_gap)
-        self._splitter = BodySplitter() if self.config.split_bodies else None
+        self._splitter = BodySplitter(depth=self.config.split_depth) if self.config.split_bodies else None
 
     def detect(self, observation: Observation) -> list[Detection]:
         check_cameras(observation)
