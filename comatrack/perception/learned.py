@@ -132,7 +132,7 @@ class CNNDetector:
             heat, size, offset = self.models.detector(x)
         lidar = clean_lidar(observation) if c.use_lidar else None
         splitter = self._splitter if lidar is not None else None
-        bodies = splitter.bodies(*lidar) if splitter is not None else None
+        bodies = None  # the scan's bodies, found when the first person box needs them
         detections = []
         for view, found in zip(VIEWS, decode(heat, size, offset, self.threshold, stride=self.models.detector.stride)):
             camera = observation.cameras[view]
@@ -146,6 +146,8 @@ class CNNDetector:
                     continue
                 height = NOMINAL_HEIGHT if label == "person" else c.robot_height
                 body_splitter = splitter if label == "person" else None
+                if body_splitter is not None and bodies is None:
+                    bodies = body_splitter.bodies(*lidar)
                 for body_box, xy, cov, refined, split in locate_bodies(camera, box, lidar, self._refiners[label],
                                                                         body_splitter, bodies, c.pixel_sigma, height):
                     extra = {"lidar": refined, "split": True} if split else {"lidar": refined}
