@@ -126,6 +126,12 @@ HSV_MEMORY = StageSpec("kalman", {"rescue_appearance_gate": 0.0})
 """The memory of the ``hsv`` presets: colour histograms of a partly hidden body drift past the rescue's
 appearance gate, so appearance does not veto a rescue there (see ``KalmanMemoryConfig``)."""
 
+LEARNED_SAFETY = StageSpec("mpc", {"target_distance": 1.1})
+"""The safety filter of the ``learned`` preset: the target's keep-out 0.1 m past the success band's 1.0 m
+floor. The ``cnn`` detector's floor points read about 5 cm too far (+0.05 m at every range on expert-driven
+AT val frames), so at 1.0 m the robot came to rest 0.93-0.99 m from a target that had stopped (README,
+"Results": stand-off from the target)."""
+
 PRESETS: dict[str, PolicyConfig] = {
     "classical": PolicyConfig(detector=StageSpec("classical"), embedder=StageSpec("hsv"),
                               grounder=StageSpec("keyword"), memory=HSV_MEMORY,
@@ -133,7 +139,7 @@ PRESETS: dict[str, PolicyConfig] = {
     "oracle": PolicyConfig(detector=StageSpec("oracle"), embedder=StageSpec("hsv"), grounder=StageSpec("keyword"),
                            memory=HSV_MEMORY, proposer=StageSpec("pursuit"), safety=StageSpec("mpc")),
     "learned": PolicyConfig(detector=StageSpec("cnn"), embedder=StageSpec("cnn"), grounder=StageSpec("text"),
-                            memory=StageSpec("kalman"), proposer=StageSpec("flow"), safety=StageSpec("mpc")),
+                            memory=StageSpec("kalman"), proposer=StageSpec("flow"), safety=LEARNED_SAFETY),
 }
 
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from comatrack import registry
-from comatrack.contract import N_WAYPOINTS, ProposerInput
+from comatrack.contract import N_WAYPOINTS, Obstacles, ProposerInput, RobotState, TargetBelief
+from comatrack.planning.kinematics import rollout
 from comatrack.policy import PolicyConfig, StageSpec, TrackingPolicy, load_policy, preset
 from comatrack.sim.env import TrackEnv
 
@@ -111,6 +112,19 @@ def test_registered_custom_stage_is_used(stt_episode):
     _run(policy, env, 3)
     assert StandStill.calls >= 3
     env.close()
+
+
+def test_the_learned_preset_stops_clear_of_the_success_bands_floor():
+    """A proposal that drives into a target standing 2 m ahead: the ``learned`` preset's safety filter stops
+    it past the 1.0 m below which a stopped target fails the episode, with room for its floor points' bias."""
+    safety = TrackingPolicy("learned").safety
+    target = TargetBelief(np.array([2.0, 0.0]), np.zeros(2), np.eye(4) * 0.01, True, 0, 0.9)
+    proposal = rollout(np.tile([1.5, 0.0, 0.0], (N_WAYPOINTS, 1)))
+    plan = safety.certify(proposal, RobotState(np.array([1.5, 0.0, 0.0])), Obstacles(None, np.zeros((0, 2)), target))
+    assert plan.success
+    nearest = np.min(np.linalg.norm(plan.waypoints[:, :2] - target.position, axis=1))
+    assert nearest >= 1.1 - safety.config.clearance_tolerance
+    assert nearest < 1.3, "it still follows: the plan comes up to the keep-out"
 
 
 def test_act_survives_missing_view_and_nan_lidar(stt_episode):
