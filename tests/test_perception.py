@@ -629,3 +629,15 @@ def test_box_bearings_ignore_the_distance_for_a_camera_at_the_origin_or_a_box_cu
     assert box_bearings(offset, sliver, 2.0) == box_bearings(offset, sliver)
     inside = np.array([300.0, 100.0, 340.0, 300.0])
     assert box_bearings(offset, inside, 0.1) == box_bearings(offset, inside)  # nearer than the camera: unreachable
+
+
+def test_feet_hidden_behind_a_box_that_reaches_lower() -> None:
+    from comatrack.perception.projection import feet_hidden
+
+    person = np.array([60.0, 20.0, 66.0, 60.0])
+    robot = np.array([50.0, 50.0, 90.0, 90.0])  # nearer: its bottom is lower, and it covers the feet
+    assert feet_hidden(person, [robot])
+    assert not feet_hidden(person, [])
+    assert not feet_hidden(person, [np.array([70.0, 50.0, 90.0, 90.0])])  # beside the feet, not over them
+    assert not feet_hidden(person, [np.array([50.0, 30.0, 90.0, 60.0])])  # ends where the person does: behind
+    assert not feet_hidden(np.array([60.0, 20.0, 66.0, 95.0]), [robot])  # the person reaches lower: in front

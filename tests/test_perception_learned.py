@@ -347,3 +347,21 @@ def test_split_bodies_finds_a_look_alike_half_behind_the_target() -> None:
         assert nearest(plain.detect(frame.observation)) > 0.2 and nearest(found) < 0.1
         parts = [d for d in found if d.extra.get("split")]
         assert len(parts) >= 2 and len({tuple(d.box) for d in parts}) == len(parts)
+
+
+def test_a_target_whose_feet_the_opponent_hides_is_put_on_the_floor_from_its_head() -> None:
+    """Duel-competitive val episode 11, steps 12-24: the opponent robot stands between the camera and the
+    target, and the target's box ends on the robot's outline, not on the floor: from the box's bottom the
+    target lands 1.1-1.5 m short of where it stands; from its top at the nominal height, within 0.2 m."""
+    data = pytest.importorskip("comatrack.learning.perception_data")
+    frames = [f for f in data.collect("duel-competitive", "val", [11], every=6, steps=24) if f.step >= 12]
+    bottom, top = CNNDetector(), CNNDetector(feet_behind_robots=True)
+
+    def target_error(detector, frame):
+        target = frame.people[frame.target]["xy"]
+        return min(float(np.linalg.norm(d.floor_xy - target)) for d in detector.detect(frame.observation)
+                   if d.label == "person" and d.floor_xy is not None)
+
+    assert len(frames) == 3
+    for frame in frames:
+        assert target_error(bottom, frame) > 1.0 and target_error(top, frame) < 0.2

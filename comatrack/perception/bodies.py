@@ -122,15 +122,16 @@ class BodySplitter:
 
 def locate_bodies(camera: CameraInfo, box: np.ndarray, lidar: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
                   refiner: LidarRefiner | None, splitter: BodySplitter | None = None,
-                  bodies: ScanBodies | None = None, pixel_sigma: float = 1.0, height: float = NOMINAL_HEIGHT
+                  bodies: ScanBodies | None = None, pixel_sigma: float = 1.0, height: float = NOMINAL_HEIGHT,
+                  bottom_visible: bool = True
                   ) -> list[tuple[np.ndarray, np.ndarray | None, np.ndarray | None, bool, bool]]:
     """``(box, floor_xy, floor_cov, refined, split)`` of each body in ``box``: one per body that
     ``splitter`` finds among ``bodies`` (:meth:`BodySplitter.bodies` of the same ``lidar``), ``split``
     True, its box the columns its silhouette fills and ``box``'s rows; otherwise ``box`` with the point
-    :func:`~.projection.locate` gives."""
+    :func:`~.projection.locate` gives (``bottom_visible`` as there)."""
     if splitter is None or bodies is None or lidar is None or refiner is None:
-        return [(box, *locate(camera, box, lidar, refiner, pixel_sigma, height), False)]
-    located = box_floor_point(camera, box, pixel_sigma, height)
+        return [(box, *locate(camera, box, lidar, refiner, pixel_sigma, height, bottom_visible), False)]
+    located = box_floor_point(camera, box, pixel_sigma, height, bottom_visible)
     if located is None:
         return [(box, None, None, False, False)]
     xy, cov = located

@@ -24,7 +24,7 @@ from .common import check_cameras, check_images, clean_lidar, detection_image, m
 from .language import parse_instruction
 from .networks import (CLASSES, CropEncoder, DetectorNet, TextEncoder, Vocabulary, crop_batch, decode,
                        fuse_batchnorm)
-from .projection import NOMINAL_HEIGHT, fuse_views, refiners_by_label
+from .projection import NOMINAL_HEIGHT, feet_hidden, fuse_views, refiners_by_label
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "data" / "perception_cnn.pt"
 
@@ -84,7 +84,11 @@ class CNNDetectorConfig:
     ``pixel_sigma`` (px): box-edge noise; ``robot_height`` (m); ``robots``; ``split_bodies``: a person box
     whose lidar surface strikes two bodies gives one detection per body, and a second detection of one
     body in a view is dropped (:class:`~.bodies.BodySplitter`; needs ``use_lidar``); ``split_depth`` (m):
-    the splitter's ``depth``."""
+    the splitter's ``depth``; ``feet_behind_robots``: a person box whose bottom edge lies inside a robot's
+    box that reaches lower in the view (a robot dog between the camera and the person hides the feet) is
+    put on the floor from its top at the nominal height (:func:`~.projection.feet_hidden`); off by
+    default: the shipped proposer learned from floor points without it, and with it the ``learned``
+    preset gained duel-static and lost duel-competitive (README, "Results": feet behind the other robot)."""
 
     checkpoint: str = str(DEFAULT_CHECKPOINT)
     threshold: float | None = None
@@ -98,6 +102,7 @@ class CNNDetectorConfig:
     robots: bool = True
     split_bodies: bool = True
     split_depth: float = 0.0
+    feet_behind_robots: bool = False
 
     def __post_init__(self) -> None:
         require(self.threshold is None or 0.0 < self.threshold < 1.0, "threshold", "must be in (0, 1) or None")
@@ -136,20 +141,23 @@ class CNNDetector:
         detections = []
         for view, found in zip(VIEWS, decode(heat, size, offset, self.threshold, stride=self.models.detector.stride)):
             camera = observation.cameras[view]
+            limits = [camera.width, camera.height, camera.width, camera.height]
+            found = [(np.clip(box, 0, limits), score, CLASSES[cls]) for box, score, cls in found]
+            robot_boxes = [box for box, _, label in found if label == "robot"] if c.feet_behind_robots else []
             in_view = []
-            for box, score, cls in found:
-                label = CLASSES[cls]
+            for box, score, label in found:
                 if label == "robot" and not c.robots:
                     continue
-                box = np.clip(box, 0, [camera.width, camera.height, camera.width, camera.height])
                 if box[2] - box[0] < 1 or box[3] - box[1] < 1:
                     continue
                 height = NOMINAL_HEIGHT if label == "person" else c.robot_height
                 body_splitter = splitter if label == "person" else None
                 if body_splitter is not None and bodies is None:
                     bodies = body_splitter.bodies(*lidar)
+                feet_seen = label != "person" or not feet_hidden(box, robot_boxes)
                 for body_box, xy, cov, refined, split in locate_bodies(camera, box, lidar, self._refiners[label],
-                                                                        body_splitter, bodies, c.pixel_sigma, height):
+                                                                        body_splitter, bodies, c.pixel_sigma, height,
+                                                                        feet_seen):
                     extra = {"lidar": refined, "split": True} if split else {"lidar": refined}
                     in_view.append(Detection(view=view, box=body_box, score=score, label=label, floor_xy=xy,
                                              floor_cov=cov, extra=extra))

@@ -65,6 +65,17 @@ def box_floor_point(camera: CameraInfo, box: np.ndarray, pixel_sigma: float = 1.
     return points[0], cov
 
 
+def feet_hidden(box: np.ndarray, occluders: Sequence[np.ndarray], tolerance: float = 1.0) -> bool:
+    """Whether the bottom centre of ``box`` (4,) px lies inside one of the ``occluders`` boxes (each (4,)
+    px, within ``tolerance`` px) that reaches lower in the image, i.e. stands nearer on the floor: the
+    object's feet are hidden behind it, and the box's bottom edge is the occluder's outline, not the
+    floor (pass ``bottom_visible=False`` to :func:`box_floor_point`)."""
+    x0, _, x1, y1 = (float(v) for v in box)
+    u = 0.5 * (x0 + x1)
+    return any(o[0] - tolerance <= u <= o[2] + tolerance and o[1] - tolerance <= y1 <= o[3] + tolerance
+               and o[3] > y1 + tolerance for o in occluders)
+
+
 def box_bearings(camera: CameraInfo, box: np.ndarray, distance: float | None = None) -> tuple[float, float]:
     """Bearing interval (rad, robot frame, about the origin, where the lidar's bearings are taken) spanned
     by the box's left and right edges, as ``(centre, half_width)``, from the pixel rays at the box's mid height.
