@@ -216,6 +216,20 @@ def test_eval_perception_takes_another_checkpoint(frames, tmp_path: Path) -> Non
         evaluate_family(frames[:1], "cnn", checkpoint=str(tmp_path / "nothing.pt"))
 
 
+def test_eval_perception_sets_stage_parameters(frames) -> None:
+    from comatrack.learning.perception_eval import evaluate_family, stage_params
+
+    assert stage_params(["detector.threshold=0.9", "grounder.x=abc"]) == {"detector": {"threshold": 0.9},
+                                                                        "grounder": {"x": "abc"}}
+    for bad in ("threshold=0.9", "memory.gate=1", "detector.=1", "detector.threshold"):
+        with pytest.raises(ValueError, match="--set"):
+            stage_params([bad])
+    strict = evaluate_family(frames[:2], "cnn", params=stage_params(["detector.threshold=0.95"]))
+    assert strict["tp"] + strict["fp"] < evaluate_family(frames[:2], "cnn")["tp"]
+    with pytest.raises(ValueError, match="no_such"):
+        evaluate_family(frames[:1], "cnn", params={"detector": {"no_such": 1}})
+
+
 def test_learned_stages_reject_bad_input(frames) -> None:
     obs = frames[0].observation
     images = dict(obs.images)

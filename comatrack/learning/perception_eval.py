@@ -166,14 +166,32 @@ def grounding_top1(frames: list, embedder, grounder) -> dict[str, tuple[float, i
     return {k: (v[0] / max(v[1], 1), v[1]) for k, v in counts.items()}
 
 
-def evaluate_family(frames: list, family: str, min_height: float = 8.0, checkpoint: str = "") -> dict[str, Any]:
+def stage_params(items: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """``{"detector": {param: value}, ...}`` from ``slot.param=value`` items (value as JSON, else a string)
+    for the detector, embedder and grounder."""
+    params: dict[str, dict[str, Any]] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        slot, dot, param = key.strip().partition(".")
+        if not (sep and dot and param) or slot not in ("detector", "embedder", "grounder"):
+            raise ValueError(f"--set {item!r} must look like detector|embedder|grounder.param=value")
+        try:
+            params.setdefault(slot, {})[param] = json.loads(raw)
+        except json.JSONDecodeError:
+            params.setdefault(slot, {})[param] = raw
+    return params
+
+
+def evaluate_family(frames: list, family: str, min_height: float = 8.0, checkpoint: str = "",
+                    params: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
     """All figures of one family over ``frames``; ``checkpoint``: weights for the ``cnn`` family's three
-    stages instead of the shipped ones."""
+    stages instead of the shipped ones; ``params``: more parameters per stage (:func:`stage_params`)."""
     det_name, emb_name, gr_name = FAMILIES[family]
     weights = {"checkpoint": checkpoint} if checkpoint and family == "cnn" else {}
-    detector = registry.build("detector", det_name, **weights)
-    embedder = registry.build("embedder", emb_name, **weights)
-    grounder = registry.build("grounder", gr_name, **weights)
+    params = params or {}
+    detector = registry.build("detector", det_name, **weights, **params.get("detector", {}))
+    embedder = registry.build("embedder", emb_name, **weights, **params.get("embedder", {}))
+    grounder = registry.build("grounder", gr_name, **weights, **params.get("grounder", {}))
     stats, robots = DetectionStats(), DetectionStats()
     latencies = []
     e2e = {}
@@ -216,7 +234,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--checkpoint", default="", help="perception checkpoint for the cnn family (default: the "
                         "shipped one)")
+    parser.add_argument("--set", action="append", default=[], metavar="SLOT.PARAM=VALUE",
+                        help="a parameter of every evaluated family's detector, embedder or grounder (value as "
+                        "JSON), e.g. --families cnn --set detector.feet_behind_robots=true; repeatable")
     args = parser.parse_args(argv)
+    params = stage_params(args.set)
     torch.set_num_threads(1)
     if args.frames:
         from comatrack.learning.perception_data import read_frame_cache
@@ -230,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     source = {"source": args.frames} if args.frames else {"suite": args.suite, "split": args.split}
     print(json.dumps({"frames": len(frames), **source}))
     for family in args.families.split(","):
-        print(json.dumps(evaluate_family(frames, family.strip(), args.min_height, args.checkpoint)), flush=True)
+        print(json.dumps(evaluate_family(frames, family.strip(), args.min_height, args.checkpoint, params)), flush=True)
     return 0
 
 
