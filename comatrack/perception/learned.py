@@ -142,10 +142,10 @@ class CNNDetector:
         for view, found in zip(VIEWS, decode(heat, size, offset, self.threshold, stride=self.models.detector.stride)):
             camera = observation.cameras[view]
             limits = [camera.width, camera.height, camera.width, camera.height]
-            found = [(np.clip(box, 0, limits), score, CLASSES[cls]) for box, score, cls in found]
-            robot_boxes = [box for box, _, label in found if label == "robot"] if c.feet_behind_robots else []
+            boxes = [(np.clip(box, 0, limits), score, CLASSES[cls]) for box, score, cls in found]
+            robot_boxes = [box for box, _, label in boxes if label == "robot"] if c.feet_behind_robots else []
             in_view = []
-            for box, score, label in found:
+            for box, score, label in boxes:
                 if label == "robot" and not c.robots:
                     continue
                 if box[2] - box[0] < 1 or box[3] - box[1] < 1:
