@@ -114,12 +114,16 @@ class PolicyConfig:
             else:
                 if current is None:
                     raise ValueError(f"slot {slot!r} is empty; set its stage first ({slot}=NAME)")
-                try:
-                    value = json.loads(raw)
-                except json.JSONDecodeError:
-                    value = raw
-                config = replace(config, **{slot: StageSpec(current.name, {**current.params, param: value})})
+                config = replace(config, **{slot: StageSpec(current.name, {**current.params, param: parse_value(raw)})})
         return config
+
+
+def parse_value(raw: str) -> Any:
+    """A ``--set`` item's value: JSON (``true``, ``0.5``, ``[1, 2]``, ...), else the text itself."""
+    try:
+        return json.loads(raw)
+    except json.JSONDecodeError:
+        return raw
 
 
 HSV_MEMORY = StageSpec("kalman", {"rescue_appearance_gate": 0.0})

@@ -27,6 +27,7 @@ from comatrack import registry
 from comatrack.contract import Detection
 from comatrack.perception.common import box_iou
 from comatrack.perception.oracle import OracleDetector, mask_boxes, seg_label
+from comatrack.policy import parse_value
 
 FAMILIES: dict[str, tuple[str, str, str]] = {
     "oracle": ("oracle", "hsv", "keyword"),
@@ -175,10 +176,7 @@ def stage_params(items: Sequence[str]) -> dict[str, dict[str, Any]]:
         slot, dot, param = key.strip().partition(".")
         if not (sep and dot and param) or slot not in ("detector", "embedder", "grounder"):
             raise ValueError(f"--set {item!r} must look like detector|embedder|grounder.param=value")
-        try:
-            params.setdefault(slot, {})[param] = json.loads(raw)
-        except json.JSONDecodeError:
-            params.setdefault(slot, {})[param] = raw
+        params.setdefault(slot, {})[param] = parse_value(raw)
     return params
 
 
