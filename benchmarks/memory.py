@@ -212,18 +212,15 @@ def bootstrap_interval(values: np.ndarray, resamples: int = 2000, seed: int = 0)
 
 
 def parse_overrides(text: str) -> dict:
-    """``"a=1,b=true"`` as ``{"a": 1, "b": True}`` (values read as JSON, else kept as strings)."""
-    import json
+    """``"a=1,b=true"`` as ``{"a": 1, "b": True}`` (values read as ``--set`` values are: JSON, else text)."""
+    from comatrack.policy import parse_value
 
     out = {}
     for item in filter(None, text.split(",")):
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise SystemExit(f"--against wants key=value items, got {item!r}")
-        try:
-            out[key.strip()] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key.strip()] = value
+        out[key.strip()] = parse_value(value)
     return out
 
 
