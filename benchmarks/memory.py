@@ -136,18 +136,16 @@ def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_st
     return out
 
 
-def print_slips(episodes, per_episode: bool, kalman: dict | None = None) -> None:
-    """Where ``kalman``'s lock (with the parameters ``kalman``) leaves the true target on each episode,
-    counted by kind (:func:`slips`)."""
+def print_slips(episodes, outputs, metrics, per_episode: bool) -> None:
+    """Where ``kalman``'s lock leaves the true target on each episode, counted by kind (:func:`slips`), from
+    its replay's ``outputs`` (one list per episode) and their ``metrics``."""
     from collections import Counter
 
-    from comatrack.memory.evaluation import SLIP_KINDS, evaluate, run_memory, slips
+    from comatrack.memory.evaluation import SLIP_KINDS, slips
 
-    memory = build("memory", "kalman", **(kalman or {}))
     counts: Counter[str] = Counter()
-    for k, ep in enumerate(episodes):
-        outputs = run_memory(memory, ep)
-        found = slips(ep, outputs, evaluate(ep, outputs))
+    for k, (ep, out, m) in enumerate(zip(episodes, outputs, metrics)):
+        found = slips(ep, out, m)
         counts.update(s.kind for s in found)
         if per_episode:
             for s in found:
@@ -158,7 +156,8 @@ def print_slips(episodes, per_episode: bool, kalman: dict | None = None) -> None
 
 
 def sim_identity(args: argparse.Namespace) -> None:
-    from comatrack.memory.evaluation import evaluate_memory, load_episodes, relabel, save_episodes
+    from comatrack.memory.evaluation import (evaluate, evaluate_memory, load_episodes, relabel, run_memory,
+                                             save_episodes, summarize)
 
     source = (f"{args.sim}/{args.split}, driven by {args.drive} (its own stages)" if args.drive else
               f"{args.sim}/{args.split}, detector {args.detector}, embedder {args.embedder}, grounder {args.grounder}")
@@ -186,13 +185,16 @@ def sim_identity(args: argparse.Namespace) -> None:
         spec = load_policy_config(args.drive).memory
         kalman = dict(spec.params) if spec is not None and spec.name == "kalman" else {}
     for name in ("kalman", "none"):
-        summary, per = evaluate_memory(build("memory", name, **(kalman if name == "kalman" else {})), episodes)
-        print("  " + summary.row(name))
+        memory = build("memory", name, **(kalman if name == "kalman" else {}))
+        outputs = [run_memory(memory, ep) for ep in episodes]
+        per = [evaluate(ep, out) for ep, out in zip(episodes, outputs)]
+        print("  " + summarize(per).row(name))
         if args.per_episode:
             for k, m in enumerate(per):
                 print(f"    episode {k:3d}: steps={m.steps:4d}  correct={m.correct_fraction:6.1%}  "
                       f"switches={m.id_switches:3d}  pos_err={m.position_error:5.2f} m")
         if name == "kalman":
+            kalman_outputs, kalman_metrics = outputs, per
             base = [m.correct_fraction for m in per]
             low, high = bootstrap_interval(np.array(base))
             print(f"    steps on the target, 95 % interval over episodes: [{low:.1%}, {high:.1%}]")
@@ -201,7 +203,7 @@ def sim_identity(args: argparse.Namespace) -> None:
         _, per = evaluate_memory(build("memory", "kalman", **{**kalman, **overrides}), episodes)
         print("  " + paired_comparison(base, [m.correct_fraction for m in per], args.against))
     if args.slips:
-        print_slips(episodes, args.per_episode, kalman)
+        print_slips(episodes, kalman_outputs, kalman_metrics, args.per_episode)
 
 
 def bootstrap_interval(values: np.ndarray, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
