@@ -2,7 +2,7 @@
 
 Learned stages round differently with another kernel set, and a closed loop turns a last-bit difference into
 another episode, so an AVX-512 machine does not give an AVX2 machine's records. With the ``avx2`` profile it
-does (README, "Command line"). Each library reads its variable once, when it is imported, so the cut has to
+does (README, "Reproducibility"). Each library reads its variable once, when it is imported, so the cut has to
 be in a process's environment before it starts: ``comatrack --cpu-dispatch avx2 ...`` runs its command in a
 child process that has it (:func:`dispatch_environment`), which checks the cut took (:func:`dispatch_problems`).
 """

@@ -133,7 +133,7 @@ appearance gate, so appearance does not veto a rescue there (see ``KalmanMemoryC
 LEARNED_SAFETY = StageSpec("mpc", {"target_distance": 1.1})
 """The safety filter of the ``learned`` preset: the target's keep-out 0.1 m past the success band's 1.0 m
 floor. The ``cnn`` detector's floor points read about 5 cm too far (+0.05 m at every range on expert-driven
-AT val frames), so at 1.0 m the robot came to rest 0.88-0.99 m from a target that had stopped (README,
+AT val frames), so at 1.0 m the robot came to rest 0.88-0.99 m from a target that had stopped (docs/experiments.md,
 "Results": stand-off from the target)."""
 
 PRESETS: dict[str, PolicyConfig] = {

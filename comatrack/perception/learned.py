@@ -88,7 +88,8 @@ class CNNDetectorConfig:
     box that reaches lower in the view (a robot dog between the camera and the person hides the feet) is
     put on the floor from its top at the nominal height (:func:`~.projection.feet_hidden`); off by
     default: the shipped proposer learned from floor points without it, and with it the ``learned``
-    preset gained duel-static and lost duel-competitive (README, "Results": feet behind the other robot)."""
+    preset gained duel-static and lost duel-competitive (docs/experiments.md, "Results": feet behind the
+    other robot)."""
 
     checkpoint: str = str(DEFAULT_CHECKPOINT)
     threshold: float | None = None

@@ -86,7 +86,7 @@ def box_bearings(camera: CameraInfo, box: np.ndarray, distance: float | None = N
     reached is taken. Without it, with the camera above the origin, or when a ray cannot get that far, the
     rays' own directions are used; so they are for a box cut by the image's left or right edge, where only
     a sliver of the body shows: followed to the body's distance, its rays land on the body's flank, where
-    lidar rays graze it (README, ``benchmarks/floor_error.py``).
+    lidar rays graze it (docs/experiments.md, ``benchmarks/floor_error.py``).
     """
     x0, y0, x1, y1 = (float(v) for v in box)
     v = 0.5 * (y0 + y1)

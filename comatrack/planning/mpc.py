@@ -152,8 +152,8 @@ class MPCConfig:
     certified plan of least tracking cost. Linearised at a path through the opponent, its keep-out
     half-plane faces the robot, and the SQP can settle on a plan that stops or turns away where one round
     the opponent's other side follows the proposal (duel-competitive val episode 2, step 206). Off by
-    default: in closed loop it helped the tracker only against an opponent without it (README, "Where
-    duel-competitive episodes fail")."""
+    default: in closed loop it helped the tracker only against an opponent without it (docs/experiments.md,
+    "Results": where duel-competitive episodes fail)."""
     detour_clearance: float = 0.1
     """How far outside the opponent's keep-out radius a detour's waypoints are bent (m)."""
     sqp_tolerance: float = 1e-2

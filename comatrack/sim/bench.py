@@ -372,8 +372,8 @@ def run_environment(records: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
     ``DISPATCH_VARIABLES`` set here (``dispatch``; each record made with some names them as
     ``cpu_dispatch``), and torch's kernel sets (``torch_cpu_capability``: those the
     ``records`` name, each worker's, else this process's when a stage has loaded torch). Learned stages
-    round differently on another CPU, and a closed loop turns that into other episodes (README, "Command
-    line")."""
+    round differently on another CPU, and a closed loop turns that into other episodes (README,
+    "Reproducibility")."""
     from importlib import metadata
 
     versions: dict[str, str | None] = {}

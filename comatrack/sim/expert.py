@@ -40,7 +40,7 @@ class ExpertConfig:
     view_goals: bool = False
     """Also keep people out of the goal's line of sight to the target, and when no goal on the trail has
     such a view, stand beside the target instead (the trail goal turned 0.5 or 1.0 rad about it). On the
-    test splits it raised SR and TR on all six suites (see the README); off by default, because the
+    test splits it raised SR and TR on all six suites (docs/experiments.md, "Results"); off by default, because the
     episodes' reference lengths were measured without it."""
 
     def __post_init__(self) -> None:
