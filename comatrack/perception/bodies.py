@@ -5,8 +5,7 @@ behind the target, seen from the robot, is one blob until they part (docs/experi
 where the identity goes in closed loop). The lidar still sees two bodies: their surfaces differ in
 range where one hides the other, and side by side their returns run twice a body wide.
 :class:`BodySplitter` cuts the scan into person-sized bodies and gives a box one floor point per body
-inside it, where
-:class:`~.projection.LidarRefiner` would give one point between them.
+inside it, where :class:`~.projection.LidarRefiner` would give one point between them.
 
 Ranges (m) and bearings (rad) are the lidar's, in the robot frame.
 """
