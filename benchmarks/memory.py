@@ -156,8 +156,8 @@ def print_slips(episodes, outputs, metrics, per_episode: bool) -> None:
 
 
 def sim_identity(args: argparse.Namespace) -> None:
-    from comatrack.memory.evaluation import (evaluate, evaluate_memory, load_episodes, relabel, run_memory,
-                                             save_episodes, summarize)
+    from comatrack.memory.evaluation import (evaluate_memory, load_episodes, relabel, replay_memory, save_episodes,
+                                             summarize)
 
     source = (f"{args.sim}/{args.split}, driven by {args.drive} (its own stages)" if args.drive else
               f"{args.sim}/{args.split}, detector {args.detector}, embedder {args.embedder}, grounder {args.grounder}")
@@ -185,9 +185,7 @@ def sim_identity(args: argparse.Namespace) -> None:
         spec = load_policy_config(args.drive).memory
         kalman = dict(spec.params) if spec is not None and spec.name == "kalman" else {}
     for name in ("kalman", "none"):
-        memory = build("memory", name, **(kalman if name == "kalman" else {}))
-        outputs = [run_memory(memory, ep) for ep in episodes]
-        per = [evaluate(ep, out) for ep, out in zip(episodes, outputs)]
+        outputs, per = replay_memory(build("memory", name, **(kalman if name == "kalman" else {})), episodes)
         print("  " + summarize(per).row(name))
         if args.per_episode:
             for k, m in enumerate(per):

@@ -8,7 +8,7 @@ import pytest
 from comatrack.contract import Detection, MemoryOutput, TargetBelief
 from comatrack.memory import KalmanMemory, NoneMemory
 from comatrack.memory.evaluation import (SLIP_KINDS, Episode, EpisodeRecorder, evaluate, evaluate_memory,
-                                         label_detections, slips, summarize)
+                                         label_detections, replay_memory, slips, summarize)
 from comatrack.memory.synthetic import Noise, tracking_episode
 
 
@@ -115,6 +115,8 @@ def test_kalman_beats_none_on_synthetic_episodes(distinct: bool, floor: float) -
                 for _ in range(8)]
     kalman, per = evaluate_memory(KalmanMemory(), episodes)
     none, _ = evaluate_memory(NoneMemory(), episodes)
+    outputs, replayed = replay_memory(KalmanMemory(), iter(episodes))  # one pass over any iterable
+    assert replayed == per and [len(o) for o in outputs] == [m.steps for m in per]
     assert kalman.correct_fraction >= floor and kalman.correct_fraction > none.correct_fraction
     assert kalman.id_switches <= 0.5 and none.id_switches > 4 * max(kalman.id_switches, 0.25)
     assert kalman.position_error < 0.5 < none.position_error

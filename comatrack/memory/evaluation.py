@@ -386,8 +386,17 @@ def summarize(metrics: Iterable[EpisodeMetrics]) -> Summary:
     )
 
 
+def replay_memory(memory: TargetMemory, episodes: Iterable[Episode], **reset_kwargs: Any
+                  ) -> tuple[list[list[MemoryOutput]], list[EpisodeMetrics]]:
+    """Run and score ``memory`` on every episode; returns its outputs (one list per episode) and the
+    per-episode metrics, for callers that look at the outputs too (e.g. :func:`slips`)."""
+    episodes = list(episodes)
+    outputs = [run_memory(memory, ep, **reset_kwargs) for ep in episodes]
+    return outputs, [evaluate(ep, out) for ep, out in zip(episodes, outputs)]
+
+
 def evaluate_memory(memory: TargetMemory, episodes: Iterable[Episode], **reset_kwargs: Any
                     ) -> tuple[Summary, list[EpisodeMetrics]]:
     """Run and score ``memory`` on every episode; returns the summary and the per-episode metrics."""
-    per = [evaluate(ep, run_memory(memory, ep, **reset_kwargs)) for ep in episodes]
+    _, per = replay_memory(memory, episodes, **reset_kwargs)
     return summarize(per), per
