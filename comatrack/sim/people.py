@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from comatrack.geometry import wrap_angle
-from comatrack.sim.paths import plan_path
+from comatrack.sim.paths import SearchGrid, plan_path
 from comatrack.sim.scene import Scene
 
 PERSON_RADIUS = 0.18
@@ -86,14 +86,15 @@ class Walker:
     def stopped(self) -> bool:
         return self.state == "stopped"
 
-    def plan_leg(self, scene: Scene, free: np.ndarray) -> bool:
-        """Plan the path to route point ``leg``; False if it is unreachable. Paths between two route
+    def plan_leg(self, scene: Scene, grid: SearchGrid) -> bool:
+        """Plan the path to route point ``leg`` on ``grid`` (the people's free cells and keep-away cost, see
+        :func:`~comatrack.sim.paths.plan_path`); False if it is unreachable. Paths between two route
         points are cached, so a looping walker plans each leg once."""
         goal = self.route[self.leg]
         key = (tuple(np.round(self.position, 1)), tuple(np.round(goal, 1)))
         path = self._paths.get(key)
         if path is None:
-            path = plan_path(scene, self.position, goal, self.radius + 0.05, keep_away=0.6, free=free)
+            path = plan_path(scene, self.position, goal, self.radius + 0.05, grid=grid)
             if path is None:
                 return False
             self._paths[key] = path
@@ -101,7 +102,7 @@ class Walker:
         self.path, self.path_index = path, 1
         return True
 
-    def step(self, dt: float, scene: Scene, free: np.ndarray, others: list[tuple[np.ndarray, float, bool]]) -> None:
+    def step(self, dt: float, scene: Scene, grid: SearchGrid, others: list[tuple[np.ndarray, float, bool]]) -> None:
         """Advance one control step. ``others``: (position, radius, has_priority) of every other body."""
         self.velocity = np.zeros(2)
         if self.state == "stopped":
@@ -112,7 +113,7 @@ class Walker:
                 self.state = "stopped"
             return
         if self.path_index >= len(self.path):
-            self._next_leg(scene, free)
+            self._next_leg(scene, grid)
             if self.state != "walking" or self.path_index >= len(self.path):
                 return
         target = self.path[self.path_index]
@@ -141,7 +142,7 @@ class Walker:
         turn = min(max(wrap_angle(desired_yaw - self.yaw), -4.0 * dt), 4.0 * dt)
         self.yaw = wrap_angle(self.yaw + turn)
 
-    def _next_leg(self, scene: Scene, free: np.ndarray) -> None:
+    def _next_leg(self, scene: Scene, grid: SearchGrid) -> None:
         if self.leg + 1 < len(self.route):
             self.leg += 1
         elif self.loop:
@@ -150,17 +151,18 @@ class Walker:
         else:
             self.state = "waiting" if self.wait_steps > 0 else "stopped"
             return
-        if not self.plan_leg(scene, free):
+        if not self.plan_leg(scene, grid):
             self.state = "waiting" if not self.loop else "walking"
             self.path, self.path_index = np.array([self.position]), 1
 
     def _crowding_factor(self, direction: np.ndarray, others: list[tuple[np.ndarray, float, bool]]) -> float:
         factor = 1.0
+        x, y = float(self.position[0]), float(self.position[1])
         for position, radius, priority in others:
-            offset = position - self.position
-            gap = math.hypot(offset[0], offset[1]) - radius - self.radius
-            if gap > 1.0:
+            gap = math.hypot(position[0] - x, position[1] - y) - radius - self.radius
+            if gap > 1.0:  # most bodies: decided without building the offset vector
                 continue
+            offset = position - self.position
             ahead = float(offset @ direction)
             reach = 1.0 if self.loop else 0.5  # the target walks on; others make way for it
             if ahead > 0 and gap < reach and ahead > 0.7 * (gap + radius + self.radius):

@@ -17,6 +17,7 @@ from comatrack.contract import CONTROL_DT, VIEWS
 from comatrack.geometry import relative_pose, rotation, world_to_body, wrap_angle
 from comatrack.sim.episodes import Episode, PersonSpec
 from comatrack.sim.metrics import StepRecord
+from comatrack.sim.paths import SearchGrid, keep_away_penalty
 from comatrack.sim.people import PERSON_RADIUS, Walker
 from comatrack.sim.robot import RobotBase
 from comatrack.sim.scene import Scene, generate_scene
@@ -28,6 +29,7 @@ TRACKER, OPPONENT = "tracker", "opponent"
 ROBOT_COLOURS = {TRACKER: (0.85, 0.85, 0.88), OPPONENT: (0.95, 0.45, 0.05)}
 SENSOR_MODES = ("all", "front", "lidar", "none")
 METRIC_SOURCES = ("segmentation", "analytic")
+PEOPLE_KEEP_AWAY = 0.6  # m: people's paths keep this far from walls where they can (paths.keep_away_penalty)
 
 
 @dataclass(frozen=True)
@@ -85,7 +87,7 @@ class TrackingSim:
         self.trails: dict[str, list[np.ndarray]] = {}
         self.rng = np.random.default_rng(0)
         self._odometry: dict[str, np.ndarray] = {}
-        self._people_free: np.ndarray | None = None
+        self._people_grid: SearchGrid | None = None  # where people plan their legs
         self._last_front: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
         self._appearances: dict[str, dict] = {}
 
@@ -96,7 +98,8 @@ class TrackingSim:
         self.rng = np.random.default_rng([episode.seed if seed is None else int(seed), 0x7EAC])
         self.scene = _scene(episode.scene_seed, episode.scene_params)
         self.world.build_scene(self.scene)
-        self._people_free = self.scene.free_mask(PERSON_RADIUS + 0.05)
+        self._people_grid = SearchGrid(self.scene.free_mask(PERSON_RADIUS + 0.05),
+                                       keep_away_penalty(self.scene, PEOPLE_KEEP_AWAY))
         specs = [episode.target, *episode.distractors]
         seg_order = self.rng.permutation(len(specs))
         self.walkers = []
@@ -122,7 +125,7 @@ class TrackingSim:
     def _walker(self, name: str, spec: PersonSpec, loop: bool) -> Walker:
         walker = Walker(name, spec.appearance, np.array(spec.start[:2], dtype=float), float(spec.start[2]),
                         np.array(spec.route, dtype=float), float(spec.speed), spec.wait_steps, loop=loop)
-        if not walker.plan_leg(self.scene, self._people_free):
+        if not walker.plan_leg(self.scene, self._people_grid):
             raise ValueError(f"episode {self.episode.episode_id}: {name}'s route is unreachable in its scene")
         return walker
 
@@ -143,7 +146,7 @@ class TrackingSim:
         bodies += [(r.pose[:2], r.radius, False) for r in self.robots.values()]
         for i, walker in enumerate(self.walkers):
             others = bodies[:i] + bodies[i + 1:]
-            walker.step(CONTROL_DT, self.scene, self._people_free, others)
+            walker.step(CONTROL_DT, self.scene, self._people_grid, others)
             bodies[i] = (walker.position, walker.radius, walker is self.target)
         self.step_count += 1
         for walker in self.walkers:
