@@ -212,16 +212,32 @@ def bootstrap_interval(values: np.ndarray, resamples: int = 2000, seed: int = 0)
 
 
 def parse_overrides(text: str) -> dict:
-    """``"a=1,b=true"`` as ``{"a": 1, "b": True}`` (values read as ``--set`` values are: JSON, else text)."""
+    """``"a=1,b=true,c=[1,2]"`` as ``{"a": 1, "b": True, "c": [1, 2]}`` (values read as ``--set`` values are:
+    JSON, else text; commas inside brackets or braces belong to the value)."""
     from comatrack.policy import parse_value
 
     out = {}
-    for item in filter(None, text.split(",")):
+    for item in filter(str.strip, top_level_items(text)):
         key, sep, value = item.partition("=")
-        if not sep or not key:
+        if not sep or not key.strip():
             raise SystemExit(f"--against wants key=value items, got {item!r}")
         out[key.strip()] = parse_value(value)
     return out
+
+
+def top_level_items(text: str) -> list[str]:
+    """``text`` split at the commas outside ``[...]`` and ``{...}``; raises ``SystemExit`` if they do not pair."""
+    items, depth, start = [], 0, 0
+    for i, char in enumerate(text):
+        depth += (char in "[{") - (char in "]}")
+        if depth < 0:
+            raise SystemExit(f"--against has an unmatched {char!r} in {text!r}")
+        if char == "," and depth == 0:
+            items.append(text[start:i])
+            start = i + 1
+    if depth:
+        raise SystemExit(f"--against has an unclosed bracket in {text!r}")
+    return items + [text[start:]]
 
 
 def paired_comparison(base: list[float], new: list[float], label: str) -> str:
@@ -259,7 +275,7 @@ def main() -> None:
                         "file) instead of the expert, recording what its own stages gave its memory: kalman's "
                         "replay (with the policy's memory settings) is then its closed-loop identity")
     parser.add_argument("--per-episode", action="store_true", help="print each episode's --sim metrics")
-    parser.add_argument("--against", default="", help="also replay kalman with these parameters (key=value,...) "
+    parser.add_argument("--against", default="", help="also replay kalman with these parameters (key=value,..., e.g. a=1,b=[1,2]) "
                         "and compare it episode by episode with the default (with --sim)")
     parser.add_argument("--slips", action="store_true", help="count where kalman's lock leaves the target in --sim "
                         "episodes, by kind (with --per-episode, each one)")

@@ -32,8 +32,14 @@ def test_the_bootstrap_interval_holds_the_mean_and_narrows_with_more_episodes() 
 def test_overrides_are_read_as_json_and_bad_items_stop_the_run() -> None:
     assert memory_benchmark.parse_overrides("rescue_distance=0,cascade=false,selection=auto") == \
         {"rescue_distance": 0, "cascade": False, "selection": "auto"}
+    assert memory_benchmark.parse_overrides("gates=[1, 2.5],extra={\"a\": [3,4]},hold=8") == \
+        {"gates": [1, 2.5], "extra": {"a": [3, 4]}, "hold": 8}
     with pytest.raises(SystemExit, match="key=value"):
         memory_benchmark.parse_overrides("rescue_distance")
+    with pytest.raises(SystemExit, match="unclosed"):
+        memory_benchmark.parse_overrides("gates=[1,2")
+    with pytest.raises(SystemExit, match="unmatched"):
+        memory_benchmark.parse_overrides("gates=1],hold=2")
 
 
 @pytest.mark.slow
