@@ -13,8 +13,9 @@ import pytest
 import torch
 
 from comatrack.contract import SEG_PERSON_BASE
-from comatrack.learning.perception_training import (build_detection_set, calibrate_threshold, centre_giou_loss,
-                                                    detector_targets, paste_clone, token_noise, warm_start)
+from comatrack.learning.perception_training import (SHIPPED_CHECKPOINT, TrainArgs, build_detection_set,
+                                                    calibrate_threshold, centre_giou_loss, detector_targets,
+                                                    main, paste_clone, token_noise, warm_start)
 from comatrack.perception import CNNDetector
 from comatrack.perception.language import tokenize
 from comatrack.perception.networks import STRIDE, UNK, DetectorNet, Vocabulary, fuse_batchnorm
@@ -245,3 +246,22 @@ def test_detector_uses_the_checkpoint_threshold_and_stride(tmp_path: Path) -> No
     torch.save(state, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="stride"):
         CNNDetector(checkpoint=str(tmp_path / "bad.pt"))
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--stride", "3"], "--stride must be one of"),
+    (["--paste", "2"], "--paste must be a share"),
+    (["--calib-precision", "1.5"], "--calib-precision must be in"),
+    (["--every", "0"], "--every must be an integer >= 1"),
+    (["--detector-epochs", "0"], "needs --init"),
+    (["--episodes", "0", "--duel-episodes", "0"], "no frames to train on"),
+])
+def test_bad_training_flags_stop_before_any_frame_is_rendered(flags, message, capsys) -> None:
+    with pytest.raises(SystemExit) as stop:
+        main(flags)
+    assert stop.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_a_training_run_writes_under_runs_unless_told_to_replace_the_shipped_checkpoint() -> None:
+    assert Path(TrainArgs().out) == Path("runs/perception_cnn.pt")
+    assert SHIPPED_CHECKPOINT.name == "perception_cnn.pt" and SHIPPED_CHECKPOINT.parent.name == "data"

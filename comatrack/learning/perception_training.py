@@ -16,7 +16,7 @@
 Entry point: :func:`main` (``argv`` as for argparse) or :func:`train` with :class:`TrainArgs`. The defaults
 train everything from scratch (about 7,600 training frames from 360 DT and 60 duel-random train episodes,
 the duel ones from both robots' cameras; 190 calibration frames, about 11,400 detector steps, 2,000
-encoder steps) and, run with ``--threads 1``,
+encoder steps) into ``runs/perception_cnn.pt``; run with ``--threads 1 --out SHIPPED_CHECKPOINT`` they
 make the shipped checkpoint (``comatrack/perception/data/perception_cnn.pt``; README, "Learned stages").
 Results are bit-identical for the same frames and ``threads`` (``workers`` does not change them). On a
 shared, oversubscribed machine ``--threads 1`` is several times faster than 2 (thread barriers stall).
@@ -35,6 +35,7 @@ from torch.nn import functional as F
 
 from comatrack.contract import SEG_PERSON_BASE, SEG_ROBOT_BASE, VIEWS
 from comatrack.learning.perception_data import read_frame_cache, write_frame_cache
+from comatrack.learning.runs import atomic_write
 from comatrack.perception.language import COLOURS, tokenize
 from comatrack.perception.common import box_iou
 from comatrack.perception.networks import (CLASSES, PAD, STRIDE, UNK, CropEncoder, DetectorNet, TextEncoder,
@@ -44,15 +45,16 @@ from comatrack.perception.phrases import LOWER, UPPER, compose
 
 EPISODE_OFFSETS = {"duel-random": 10_000, "at": 20_000}
 """Added to the episode index of a suite's frames so that (episode, seg id) identities stay distinct."""
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "perception" / "data" / "perception_cnn.pt"
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "perception" / "data" / "perception_cnn.pt"
+"""The checkpoint the ``learned`` preset loads; written only when ``--out`` names it."""
 
 
 @dataclass
 class TrainArgs:
     """Arguments of the perception training run."""
 
-    out: str = str(DEFAULT_CHECKPOINT)
-    """where to write the checkpoint"""
+    out: str = "runs/perception_cnn.pt"
+    """where to write the checkpoint (the shipped one is ``SHIPPED_CHECKPOINT``; name it to replace it)"""
     episodes: int = 360
     """train-split DT episodes to render"""
     duel_episodes: int = 60
@@ -112,6 +114,37 @@ class TrainArgs:
     workers: int = 2
     """1: everything in this process; 2: frames rendered by two processes, and the encoder stage in a second
     process beside the detector's (same result)"""
+
+    def __post_init__(self) -> None:
+        """Check the arguments before any frame is rendered; ``ValueError`` names the flag."""
+        counts = {"episodes": 0, "duel_episodes": 0, "at_episodes": 0, "every": 1, "steps": 1, "calib_episodes": 0,
+                  "detector_epochs": 0, "embed_steps": 0, "batch": 1, "dim": 1, "width": 1, "threads": 1,
+                  "workers": 1}
+        for name, least in counts.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueError(f"--{name.replace('_', '-')} must be an integer >= {least}, got {value!r}")
+        choices = {"stride": (2, 4), "coarsest": (8, 16), "opponent_views": (0, 1), "freeze_backbone": (0, 1)}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"--{name.replace('_', '-')} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not 0.0 <= self.paste <= 1.0:
+            raise ValueError(f"--paste must be a share in [0, 1], got {self.paste!r}")
+        if not 0.0 < self.calib_precision <= 1.0:
+            raise ValueError(f"--calib-precision must be in (0, 1], got {self.calib_precision!r}")
+        for name in ("giou_weight", "min_height"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)!r}")
+        if self.lr <= 0:
+            raise ValueError(f"--lr must be > 0, got {self.lr!r}")
+        if self.episodes + self.duel_episodes + self.at_episodes == 0:
+            raise ValueError("--episodes, --duel-episodes and --at-episodes are all 0: no frames to train on")
+        if self.detector_epochs == 0 and not self.init:
+            raise ValueError("--detector-epochs 0 keeps a detector, so it needs --init (a checkpoint to start from)")
+        if self.freeze_backbone and not self.init:
+            raise ValueError("--freeze-backbone 1 needs --init (a checkpoint to start from)")
+        if not self.out:
+            raise ValueError("--out must name the checkpoint file to write")
 
 
 # --- data ---------------------------------------------------------------------------------------------
@@ -637,7 +670,7 @@ def train(args: TrainArgs, log=print) -> dict:
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(checkpoint, out)
+    atomic_write(lambda tmp: torch.save(checkpoint, tmp), out)  # a run stopped here leaves the old file whole
     log(f"saved {out} ({out.stat().st_size / 1e6:.2f} MB, {time.time() - t0:.0f}s total)")
     return checkpoint
 
@@ -648,7 +681,10 @@ def main(argv: list[str] | None = None) -> int:
     for f in fields(TrainArgs):
         default = f.default
         parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(default), default=default)
-    args = TrainArgs(**vars(parser.parse_args(argv)))
+    try:
+        args = TrainArgs(**vars(parser.parse_args(argv)))
+    except ValueError as error:
+        parser.error(str(error))
     train(args)
     return 0
 
