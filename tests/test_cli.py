@@ -101,6 +101,11 @@ def test_resume_ignores_records_of_other_episodes_or_policies(tmp_path, episodes
     assert main(base + ["--policy", "gt-servo"]) == 0  # another policy: its own records
     assert json.loads((out / "summary.json").read_text())["policy"] == "gt-servo"
     assert all(json.loads(l)["policy"] == "gt-servo" for l in (out / "episodes.jsonl").read_text().splitlines())
+    # each set-aside file keeps its records: the second one does not overwrite the first
+    set_aside = sorted(p.name for p in out.glob("episodes.jsonl.old*"))
+    assert set_aside == ["episodes.jsonl.old", "episodes.jsonl.old.1"]
+    assert json.loads((out / "episodes.jsonl.old").read_text())["episode_hash"] == "0" * 16
+    assert json.loads((out / "episodes.jsonl.old.1").read_text())["policy"] == "expert"
 
 
 def test_perception_commands_take_their_own_arguments():
@@ -150,6 +155,30 @@ def test_bench_refuses_opponent_set_without_an_opponent_policy(tmp_path, capsys)
     code = main(["bench", "--suite", "duel-competitive", "--split", "val", "--policy", "expert", "--episodes", "1",
                  "--opponent-set", "proposer=pursuit", "--out", str(tmp_path)])
     assert code == 2 and "needs a named opponent_policy" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--suite", "stt", "--episodes", "0"], "episodes=0 must be at least 1"),
+    (["--suite", "duel-random", "--opponent-policy", "expert"], "in duel-random the opponent is scripted"),
+    (["--suite", "stt", "--opponent-policy", "expert"], "stt has no opponent"),
+    (["--suite", "dt", "--episodes-file", None], "episodes are of stt"),
+])
+def test_bench_refuses_runs_that_would_not_do_what_they_say(tmp_path, episodes_file, capsys, flags, message):
+    flags = [str(episodes_file) if flag is None else flag for flag in flags]
+    (tmp_path / "episodes.jsonl").write_text("{}\n")  # a run's records, which a refused run must leave alone
+    code = main(["bench", "--split", "val", "--policy", "expert", "--out", str(tmp_path), "--quiet", *flags])
+    assert code == 2 and message in capsys.readouterr().err
+    assert (tmp_path / "episodes.jsonl").read_text() == "{}\n" and not list(tmp_path.glob("*.old*"))
+
+
+def test_the_summary_names_the_opponent_that_played():
+    from comatrack.sim.bench import opponent_label
+
+    assert opponent_label(BenchConfig(suite="duel-competitive", policy="learned")) == "learned"
+    assert opponent_label(BenchConfig(suite="duel-competitive", policy="learned", opponent_policy="oracle")) == "oracle"
+    assert opponent_label(BenchConfig(suite="duel-random", policy="learned")) == "random"
+    assert opponent_label(BenchConfig(suite="duel-static", policy="learned")) == "static"
+    assert opponent_label(BenchConfig(suite="dt", policy="learned")) is None
 
 
 def test_resume_fingerprints_only_the_episodes_it_has_records_of(tmp_path):

@@ -13,6 +13,7 @@ from comatrack.contract import Observation
 from comatrack.sim.baselines import GTServo
 from comatrack.sim.duel import DuelEnv
 from comatrack.sim.env import TrackEnv
+from comatrack.sim.generate import sample_episode
 
 
 def test_check_env(stt_episode):
@@ -105,8 +106,8 @@ def _expert_actions(env, expert, steps=150):
     return np.array(actions)
 
 
-def test_an_expert_never_reset_follows_the_next_episode_as_a_fresh_one(stt_episode, dt_episode):
-    env = TrackEnv(suite="dt", split="val", episodes=[stt_episode, dt_episode], sensors="none")
+def test_an_expert_never_reset_follows_the_next_episode_as_a_fresh_one(dt_episode):
+    env = TrackEnv(suite="dt", split="val", episodes=[sample_episode("dt", "val", 0, seed=0), dt_episode], sensors="none")
     env.reset(options={"episode_index": 0})
     kept = env.expert()  # wrapped in a lambda by a user, so nobody calls its reset
     _expert_actions(env, kept)
@@ -189,3 +190,8 @@ def test_expert_view_goals_keep_a_person_out_of_the_line_of_sight(dt_episode):
     assert not view._sees_target(goal) and view._sees_target(moved)
     assert 0.9 < np.linalg.norm(moved - target) < 2.5  # still in the success band, beside or nearer
     env.close()
+
+
+def test_episodes_of_another_suite_are_refused(stt_episode, dt_episode):
+    with pytest.raises(ValueError, match="episodes are of stt"):
+        TrackEnv(suite="dt", split="val", episodes=[dt_episode, stt_episode], sensors="none")

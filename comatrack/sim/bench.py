@@ -124,6 +124,14 @@ def make_env(config: BenchConfig) -> TrackEnv:
     return env
 
 
+def opponent_label(config: BenchConfig) -> str | None:
+    """Who played the opponent: the named or the tracker's policy in duel-competitive, ``"static"`` or
+    ``"random"`` (scripted) in the other duels, ``None`` without one."""
+    if config.suite == "duel-competitive":
+        return config.opponent_policy or config.policy
+    return config.suite.removeprefix("duel-") if config.suite.startswith("duel-") else None
+
+
 def load_plugins(config: BenchConfig) -> None:
     import importlib
 
@@ -266,10 +274,26 @@ def _done(path: Path, fingerprint: Callable[[int], str], total: int, policy: str
             and r.get("episode_hash") == fingerprint(r["episode_index"])}
 
 
+def _free_name(path: Path) -> Path:
+    """``path`` if nothing is there, else the first of ``path.1``, ``path.2``, ... that is free."""
+    candidate, n = path, 0
+    while candidate.exists():
+        n += 1
+        candidate = path.with_name(f"{path.name}.{n}")
+    return candidate
+
+
 def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
     """Run (or resume) a benchmark and write its outputs; returns the summary."""
     if config.workers < 1:
         raise ValueError(f"workers={config.workers} must be at least 1")
+    if config.episodes is not None and config.episodes < 1:
+        raise ValueError(f"episodes={config.episodes} must be at least 1 (or None: the whole split)")
+    if config.opponent_policy is not None and config.suite != "duel-competitive":
+        raise ValueError(f"opponent_policy (--opponent-policy) drives the opponent of duel-competitive only; in "
+                         f"{config.suite} the opponent is scripted" if config.suite.startswith("duel") else
+                         f"opponent_policy (--opponent-policy) drives the opponent of duel-competitive only; "
+                         f"{config.suite} has no opponent")
     load_plugins(config)
     policy_spec(config.policy)
     if config.opponent_policy is not None:
@@ -308,8 +332,9 @@ def _run(config: BenchConfig, out: Path, progress: bool) -> dict[str, Any]:
     finally:
         probe.close()
     if log.exists() and len(log.read_text().splitlines()) != len(done):
-        # records of other episode content or another policy: set the file aside, keep what still holds
-        log.replace(log.with_suffix(".jsonl.old"))
+        # records of other episode content, another policy or beyond --episodes: set the file aside (under
+        # a name no earlier set-aside has), keep what still holds
+        log.replace(_free_name(log.with_suffix(".jsonl.old")))
         log.write_text("".join(json.dumps(done[i]) + "\n" for i in sorted(done)))
     todo = [i for i in range(total) if i not in done]
     bar = None
@@ -402,7 +427,7 @@ def write_summary(config: BenchConfig, records: list[dict[str, Any]], out: Path)
     summary = {"suite": config.suite, "split": config.split, "policy": config.policy, "label": run_label(config),
                "overrides": list(config.overrides),
                "opponent_overrides": list(opponent_overrides(config)) if config.suite == "duel-competitive" else [],
-               "opponent_policy": config.opponent_policy or (config.policy if config.suite.startswith("duel") else None),
+               "opponent_policy": opponent_label(config),
                **metrics, "environment": run_environment(records)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / "summary.md").write_text(summary_table([summary]))

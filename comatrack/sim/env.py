@@ -97,6 +97,10 @@ class EpisodeSet:
         self._fixed = list(episodes) if episodes is not None else None
         if self._fixed is not None and not self._fixed:
             raise ValueError("the episode list is empty")
+        others = sorted({e.suite for e in self._fixed or () if e.suite != suite})
+        if others:
+            raise ValueError(f"suite {suite!r} was asked for, but the episodes are of {', '.join(others)}: give "
+                             "the episodes' own suite (its metrics and opponent follow the suite)")
         self._generated: dict[int, Episode] = {}
         self.count = len(self._fixed) if self._fixed is not None else count
 
