@@ -51,7 +51,12 @@ class PolicyConfig:
     controller: StageSpec = StageSpec("velocity")
     embedder: StageSpec | None = None
     obstacle_points: int = 24
-    """How many of the nearest lidar returns the safety filter keeps out of."""
+    """How many of the nearest lidar returns the safety filter keeps out of (>= 1)."""
+
+    def __post_init__(self) -> None:
+        points = self.obstacle_points
+        if isinstance(points, bool) or not isinstance(points, int) or points < 1:
+            raise ValueError(f"obstacle_points must be an integer >= 1, got {points!r}")
 
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)
@@ -71,14 +76,16 @@ class PolicyConfig:
                 continue
             if isinstance(value, str):
                 stages[slot] = StageSpec(value)
-            elif isinstance(value, Mapping) and "name" in value:
+            elif isinstance(value, Mapping) and "name" in value and set(value) <= {"name", "params"} \
+                    and isinstance(value.get("params", {}), Mapping):
                 stages[slot] = StageSpec(str(value["name"]), dict(value.get("params", {})))
             else:
-                raise ValueError(f"policy config {slot!r} must be a stage name or {{'name', 'params'}}, got {value!r}")
+                raise ValueError(f"policy config {slot!r} must be a stage name or {{'name': NAME, 'params': "
+                                 f"{{...}}}}, got {value!r}")
         missing = [slot for slot in ("detector", "grounder", "memory", "proposer", "safety") if slot not in stages]
         if missing:
             raise ValueError(f"policy config lacks {', '.join(missing)}")
-        return cls(**stages, obstacle_points=int(data.get("obstacle_points", 24)))
+        return cls(**stages, obstacle_points=data.get("obstacle_points", 24))
 
     @classmethod
     def from_file(cls, path: str | Path) -> "PolicyConfig":

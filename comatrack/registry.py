@@ -13,6 +13,7 @@ lists the valid ones.
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import fields, replace
 from typing import Any, Callable, TypeVar
 
@@ -66,8 +67,9 @@ def make_config(config_type: type[C], config: C | None, overrides: dict[str, Any
     """``config`` (or the default ``config_type()``) with keyword ``overrides`` applied.
 
     Stages take ``(config=None, **overrides)`` through this, so a registry ``build`` can pass plain
-    keyword parameters. Unknown names raise ``ValueError`` listing the valid ones; value checks run in
-    the config's ``__post_init__``.
+    keyword parameters. Unknown names raise ``ValueError`` listing the valid ones, and so does a value of
+    the wrong kind for a ``bool``, ``int``, ``float`` or ``str`` field (e.g. the text ``"False"`` for a
+    switch, which would count as on); value checks run in the config's ``__post_init__``.
     """
     base = config if config is not None else config_type()
     if not isinstance(base, config_type):
@@ -77,4 +79,24 @@ def make_config(config_type: type[C], config: C | None, overrides: dict[str, Any
     if unknown:
         raise ValueError(f"unknown {config_type.__name__} parameter(s) {', '.join(unknown)}; "
                          f"valid: {', '.join(sorted(valid))}")
+    annotations = {f.name: f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+                   for f in fields(config_type)}  # type: ignore[arg-type]
+    for name, value in overrides.items():
+        optional = annotations[name].endswith(" | None")
+        expected = _KINDS_OF_VALUE.get(annotations[name].removesuffix(" | None"))
+        if expected is None or (optional and value is None):
+            continue
+        kind, accepts = expected
+        if not accepts(value):
+            raise ValueError(f"{config_type.__name__}.{name} must be {kind}, got {value!r} ({type(value).__name__})")
     return replace(base, **overrides) if overrides else base  # type: ignore[type-var]
+
+
+_KINDS_OF_VALUE: dict[str, tuple[str, Callable[[Any], bool]]] = {
+    "bool": ("true or false", lambda v: isinstance(v, bool) or type(v).__name__ == "bool_"),
+    "int": ("an integer", lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool)),
+    "float": ("a number", lambda v: isinstance(v, numbers.Real) and not isinstance(v, bool)),
+    "str": ("text", lambda v: isinstance(v, str)),
+}
+"""What a simply annotated config field accepts (``X | None`` also takes ``None``); other annotations are
+left to the config's own checks."""

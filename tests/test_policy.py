@@ -90,6 +90,26 @@ def test_config_file_round_trip(tmp_path):
         PolicyConfig.from_dict({"detector": "oracle"})
 
 
+@pytest.mark.parametrize("bad, message", [
+    ({"proposer": {"name": "pursuit", "param": {"speed": 1}}}, "must be a stage name or"),  # a misspelt key
+    ({"proposer": {"name": "pursuit", "params": None}}, "must be a stage name or"),
+    ({"obstacle_points": 0}, "obstacle_points must be an integer >= 1"),
+    ({"obstacle_points": 2.7}, "obstacle_points must be an integer >= 1"),
+])
+def test_a_config_that_would_be_read_otherwise_than_written_is_refused(bad, message):
+    with pytest.raises(ValueError, match=message):
+        PolicyConfig.from_dict({**preset("oracle").to_dict(), **bad})
+
+
+def test_a_parameter_of_the_wrong_kind_is_refused_naming_it():
+    """``--set proposer.seek_sight=False`` is not JSON, so it arrives as the text "False", which is truthy."""
+    with pytest.raises(ValueError, match="PursuitConfig.seek_sight must be true or false, got 'False'"):
+        load_policy("oracle", ["proposer.seek_sight=False"])
+    with pytest.raises(ValueError, match="must be a number, got 'far'"):
+        load_policy("oracle", ["safety.margin=far"])
+    assert load_policy("oracle", ["proposer.seek_sight=false"]).proposer.config.seek_sight is False
+
+
 class StandStill:
     """A user's own proposer: always holds position."""
 
