@@ -27,6 +27,10 @@ N_WAYPOINTS: int = 5
 WAYPOINT_DT: float = 0.2
 """Waypoint ``k`` (1-based) is the pose planned ``k * WAYPOINT_DT`` seconds after the prediction."""
 
+SUITES: tuple[str, ...] = ("stt", "dt", "at", "duel-static", "duel-random", "duel-competitive")
+"""The benchmark suites (EVT-Bench's three, CoMaTrack-Bench's duels), as sim and the learning commands name them."""
+SPLITS: tuple[str, ...] = ("train", "val", "test")
+
 MAX_SPEED: tuple[float, float, float] = (2.0, 1.0, 2.0)
 """Robot-dog body-velocity limits ``(vx m/s, vy m/s, wz rad/s)``; a normalised action of 1 means this."""
 

@@ -15,12 +15,12 @@ from comatrack.sim.bench import RESOLVERS, PolicySpec, register_policy
 def _spec(config: PolicyConfig) -> PolicySpec:
     def factory(env, robot, overrides):
         final = config.with_overrides(overrides)
-        if final.detector.name == "oracle" and not env.config.observe_segmentation:
+        if final.needs_segmentation and not env.config.observe_segmentation:
             raise ValueError("detector=oracle needs segmentation in the observation: run a policy whose base "
                              "config uses the oracle detector (e.g. --policy oracle)")
         return TrackingPolicy(final)
 
-    return PolicySpec(factory, sensors="all", observe_segmentation=config.detector.name == "oracle")
+    return PolicySpec(factory, sensors="all", observe_segmentation=config.needs_segmentation)
 
 
 def _resolve(name: str) -> PolicySpec | None:

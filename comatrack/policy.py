@@ -58,6 +58,12 @@ class PolicyConfig:
         if isinstance(points, bool) or not isinstance(points, int) or points < 1:
             raise ValueError(f"obstacle_points must be an integer >= 1, got {points!r}")
 
+    @property
+    def needs_segmentation(self) -> bool:
+        """Whether the detector reads the simulator's segmentation masks (the privileged ``oracle`` one), so
+        an env must be built with ``observe_segmentation=True`` for it."""
+        return self.detector.name == "oracle"
+
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)
         return {k: v for k, v in data.items() if v is not None}

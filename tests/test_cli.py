@@ -87,6 +87,12 @@ def test_video(tmp_path, episodes_file):
     assert out.stat().st_size > 1000
 
 
+def test_video_of_an_episode_past_the_end_says_so(tmp_path, episodes_file, capsys):
+    code = main(["video", "--suite", "stt", "--split", "val", "--episodes-file", str(episodes_file), "--episode", "5",
+                 "--out", str(tmp_path / "ep.mp4")])
+    assert code == 2 and "episode index 5 is outside [0, 2)" in capsys.readouterr().err
+
+
 def test_resume_ignores_records_of_other_episodes_or_policies(tmp_path, episodes_file):
     out = tmp_path / "run"
     base = ["bench", "--suite", "stt", "--split", "val", "--episodes-file", str(episodes_file), "--out", str(out),

@@ -163,7 +163,7 @@ def test_cli_trains_and_reports_bad_arguments(tmp_path, capsys) -> None:
     from comatrack.cli import main
 
     assert main(["train", "grpo", "--out", str(tmp_path / "g.pt"), "--suite", "nope"]) == 2
-    assert "suite must name suites" in capsys.readouterr().out
+    assert "suite must name suites" in capsys.readouterr().err
     assert main(["train", "grpo", "--out", str(tmp_path / "g.pt"), "--iterations", "1", "--episodes", "1",
                  "--group", "2", "--max-steps", "5", "--quiet"]) == 0
     assert "trained 1 iteration(s)" in capsys.readouterr().out and (tmp_path / "g.pt").exists()

@@ -195,3 +195,11 @@ def test_expert_view_goals_keep_a_person_out_of_the_line_of_sight(dt_episode):
 def test_episodes_of_another_suite_are_refused(stt_episode, dt_episode):
     with pytest.raises(ValueError, match="episodes are of stt"):
         TrackEnv(suite="dt", split="val", episodes=[dt_episode, stt_episode], sensors="none")
+
+
+def test_a_sim_config_beside_sensor_arguments_is_refused(stt_episode):
+    from comatrack.sim.tracking import SimConfig
+
+    with pytest.raises(ValueError, match="sim_config holds observe_segmentation, image_size too"):
+        TrackEnv(suite="stt", split="val", episodes=[stt_episode], sim_config=SimConfig(), observe_segmentation=True,
+                 image_size=(64, 48))

@@ -29,13 +29,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from comatrack.contract import N_WAYPOINTS, ProposerInput
+from comatrack.contract import N_WAYPOINTS, SPLITS, SUITES, ProposerInput
 from comatrack.geometry import world_to_body
 from comatrack.planning.condition import ConditionConfig, condition_dim, encode_condition
 from comatrack.planning.kinematics import hold_waypoints
@@ -43,7 +44,6 @@ from comatrack.policy import TrackingPolicy, load_policy, load_policy_config
 
 MANIFEST = "manifest.json"
 FORMAT = "comatrack.flow_dataset/1"
-SUITES = ("stt", "dt", "at", "duel-static", "duel-random", "duel-competitive")
 
 
 class RecordingProposer:
@@ -163,8 +163,16 @@ def collect(args: CollectArgs) -> dict[str, Any]:
     for suite in suites:
         if suite not in SUITES:
             raise ValueError(f"unknown suite {suite!r}; valid suites: {', '.join(SUITES)}")
+    if args.split not in SPLITS:
+        raise ValueError(f"unknown split {args.split!r}; valid splits: {', '.join(SPLITS)}")
     if args.episodes < 1:
         raise ValueError(f"episodes={args.episodes} must be at least 1")
+    if args.max_steps < 0:
+        raise ValueError(f"max_steps={args.max_steps} must be >= 0 (0: the episode's own cap)")
+    if args.shard_size < 1:
+        raise ValueError(f"shard_size={args.shard_size} must be at least 1")
+    if args.threads < 1:
+        raise ValueError(f"threads={args.threads} must be at least 1")
     if not 0.0 <= args.beta <= 1.0:
         raise ValueError(f"beta={args.beta} must lie in [0, 1]")
     if not args.max_belief_error >= 0.0:
@@ -172,7 +180,7 @@ def collect(args: CollectArgs) -> dict[str, Any]:
     labels = ExpertConfig(follow_distance=args.expert_follow_distance, view_goals=args.expert_view_goals)
     import torch
 
-    torch.set_num_threads(max(1, int(args.threads)))
+    torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     condition = ConditionConfig()
@@ -189,7 +197,8 @@ def collect(args: CollectArgs) -> dict[str, Any]:
     envs: dict[str, Any] = {}
     for job, (suite, k, episode) in enumerate(jobs):
         if suite not in envs:
-            envs[suite] = TrackEnv(suite=suite, split=args.split, episodes=[episode], sensors="all")
+            envs[suite] = TrackEnv(suite=suite, split=args.split, episodes=[episode], sensors="all",
+                                   observe_segmentation=policy.config.needs_segmentation)
         env = envs[suite]
         obs, info = env.reset(options={"episode": episode})
         expert = env.expert(config=labels)
@@ -308,7 +317,7 @@ _DOCS = {"out": "folder for the shards and the manifest", "suite": "suite(s), co
          "seed": "episode generator seed and DAgger coin seed",
          "perception": "preset/config whose perception and memory build the conditions",
          "dagger_policy": "policy that drives with probability --beta (expert labels)",
-         "beta": "DAgger probability per step", "max_steps": "cap on steps per episode (0: none)",
+         "beta": "DAgger probability per step", "max_steps": "cap on steps per episode (0: the episode's own cap)",
          "max_belief_error": "leave out steps whose target belief is farther than this (m) from the true "
                              "target (0: keep all)",
          "expert_view_goals": "label with the expert that keeps people out of its line of sight",
@@ -321,7 +330,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         manifest = collect(CollectArgs(**vars(args)))
     except (ValueError, KeyError, FileNotFoundError) as error:
-        print(f"comatrack collect: error: {error}")
+        print(f"comatrack collect: error: {error}", file=sys.stderr)
         return 2
     print(f"wrote {manifest['samples']} samples in {len(manifest['shards'])} shard(s) to {args.out} "
           f"({manifest['skipped']} of {manifest['steps']} steps skipped: no target belief"

@@ -50,6 +50,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import sys
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -58,15 +59,13 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from comatrack.contract import ProposerInput
+from comatrack.contract import SPLITS, SUITES, ProposerInput
 from comatrack.learning import runs
 from comatrack.learning.runs import log_path, state_path
 from comatrack.planning.flow_proposer import DEFAULT_CHECKPOINT, FlowProposer, StochasticProposal
 from comatrack.policy import TrackingPolicy
 
 STATE_FORMAT = "comatrack.flow_grpo_state/1"
-SUITES = ("stt", "dt", "at", "duel-static", "duel-random", "duel-competitive")
-SPLITS = ("train", "val", "test")
 RESUME_KEYS = ("init", "suite", "split", "policy", "episodes", "group", "segment", "segment_discount",
                "max_steps", "noise_std", "clip", "kl", "lr", "epochs", "batch", "grad_clip", "seed")
 """Arguments a resumed run must share with the run it continues."""
@@ -149,8 +148,9 @@ class GRPOArgs:
         for name, ok in checks.items():
             if not ok:
                 raise ValueError(f"{name}={getattr(self, name)!r} is out of range")
-        if self.eval_split not in SPLITS:
-            raise ValueError(f"eval_split must be one of {', '.join(SPLITS)}, got {self.eval_split!r}")
+        for name in ("split", "eval_split"):
+            if getattr(self, name) not in SPLITS:
+                raise ValueError(f"{name} must be one of {', '.join(SPLITS)}, got {getattr(self, name)!r}")
         return suites
 
 
@@ -278,17 +278,12 @@ def rollout(env: Any, episode: Any, policy: TrackingPolicy, explorer: ExploringF
                    bool(info.get("outcome", {}).get("success", False)))
 
 
-def _needs_segmentation(policy: TrackingPolicy) -> bool:
-    """Whether the pipeline's detector reads the segmentation mask (the ``oracle`` one)."""
-    return policy.config.detector is not None and policy.config.detector.name == "oracle"
-
-
 class _Envs:
     """One environment per suite, built on first use (the competitive one with the opponent pipeline)."""
 
     def __init__(self, split: str, policy: TrackingPolicy, opponent: TrackingPolicy | None) -> None:
         self.split, self.opponent, self.envs = split, opponent, {}
-        self.segmentation = _needs_segmentation(policy)
+        self.segmentation = policy.config.needs_segmentation
 
     def __call__(self, suite: str, episode: Any) -> Any:
         from comatrack.sim import TrackEnv
@@ -318,7 +313,7 @@ class HeldOutEvaluation:
         if "duel-competitive" in suites:
             opponent = _policy(args)
             opponent.proposer.model = model
-        segmentation = _needs_segmentation(self.policy)
+        segmentation = self.policy.config.needs_segmentation
         self.envs = [TrackEnv(suite=suite, split=args.eval_split, sensors="all", observe_segmentation=segmentation,
                               max_steps=args.max_steps or None,
                               opponent_policy=opponent if suite == "duel-competitive" else None)
@@ -503,7 +498,7 @@ def run(namespace: argparse.Namespace) -> int:
     try:
         result = train(GRPOArgs(**values))
     except (ValueError, KeyError, FileNotFoundError) as error:
-        print(f"comatrack train grpo: error: {error.args[0] if isinstance(error, KeyError) else error}")
+        print(f"comatrack train grpo: error: {error.args[0] if isinstance(error, KeyError) else error}", file=sys.stderr)
         return 2
     last = result["rows"][-1] if result["rows"] else {}
     print(f"trained {result['iteration']} iteration(s); last: mean return {last.get('mean_return', 'n/a')}, "

@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import math
+import sys
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -99,11 +100,12 @@ def train(args: SFTArgs) -> dict[str, Any]:
         raise ValueError("data must name at least one collection folder")
     if args.stop_after < 0:
         raise ValueError(f"stop_after={args.stop_after} must be >= 0")
-    hyper = FlowTrainConfig(steps=max(1, args.epochs), batch_size=args.batch, lr=args.lr,
+    for name in ("epochs", "batch", "hidden", "depth", "threads"):  # the rest FlowTrainConfig checks by name
+        if getattr(args, name) < 1:
+            raise ValueError(f"{name}={getattr(args, name)} must be at least 1")
+    hyper = FlowTrainConfig(steps=args.epochs, batch_size=args.batch, lr=args.lr,
                             weight_decay=args.weight_decay, sigma=args.sigma, grad_clip=args.grad_clip, seed=args.seed)
-    if args.epochs < 1:
-        raise ValueError(f"epochs={args.epochs} must be at least 1")
-    torch.set_num_threads(max(1, int(args.threads)))
+    torch.set_num_threads(args.threads)
     parts = [load_dataset(folder) for folder in args.data]
     conditions = np.concatenate([c for c, _, _ in parts])
     waypoints = np.concatenate([w for _, w, _ in parts])
@@ -235,7 +237,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         result = train(SFTArgs(**values))
     except (ValueError, FileNotFoundError) as error:
-        print(f"comatrack train sft: error: {error}")
+        print(f"comatrack train sft: error: {error}", file=sys.stderr)
         return 2
     last = result["losses"][-1] if result["losses"] else float("nan")
     print(f"trained {result['epoch']} epoch(s), {result['steps']} steps on {result['samples']} samples; "

@@ -85,8 +85,10 @@ class DuelEnv(ParallelEnv):
             raise ValueError(f"actions lack agents {missing}")
         self.sim.step({agent: validate_action(actions[agent]) for agent in self.agents})
         gap = float(np.hypot(*(self.sim.robots[TRACKER].pose[:2] - self.sim.robots[OPPONENT].pose[:2])))
-        observations, rewards, terminations, truncations, infos = {}, {}, {}, {}, {}
+        rewards, terminations, truncations, infos = {}, {}, {}, {}
         end_for_all = None
+        # observe first: each front view rendered for the observation is the one the step record's metric reads
+        observations = {agent: self.sim.observe(agent)[0] for agent in self.agents}
         records = {agent: self.sim.step_record(agent) for agent in self.agents}
         for agent in self.agents:
             end = self._trackers[agent].update(records[agent]) if self._trackers[agent].end_reason is None else None
@@ -95,7 +97,6 @@ class DuelEnv(ParallelEnv):
             if agent == TRACKER:
                 end_for_all = end
         for agent in self.agents:
-            observations[agent] = self.sim.observe(agent)[0]
             infos[agent] = self._info(agent)
             terminations[agent] = end_for_all in ("collision", "lost", "target_stopped")
             truncations[agent] = end_for_all == "max_steps"

@@ -125,6 +125,8 @@ class TrackEnv(gym.Env):
     ``opponent_policy`` drives the opponent in ``duel-competitive`` episodes: a callable
     ``(observation, info) -> action`` seeing the opponent's own sensors, or ``None`` for the privileged
     expert aiming 1.25 m behind the target. Static and random opponents are scripted in sim.
+    ``sim_config`` replaces the sensor arguments (``sensors``, ``observe_segmentation``, ``metric_source``,
+    ``image_size``, ``odometry_noise``); giving both is refused.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -139,6 +141,12 @@ class TrackEnv(gym.Env):
             raise ValueError(f"render_mode={render_mode!r} is not one of {self.metadata['render_modes']} or None")
         from comatrack.sim.sensors import CameraConfig
 
+        given = {"sensors": sensors != "all", "observe_segmentation": observe_segmentation,
+                 "metric_source": metric_source != "segmentation", "image_size": tuple(image_size) != (128, 96),
+                 "odometry_noise": odometry_noise != 0.0}
+        if sim_config is not None and any(given.values()):
+            raise ValueError(f"sim_config holds {', '.join(k for k, v in given.items() if v)} too: set them in the "
+                             "SimConfig, not beside it")
         self.config = sim_config or SimConfig(camera=CameraConfig(width=image_size[0], height=image_size[1]),
                                               sensors=sensors, observe_segmentation=observe_segmentation,
                                               metric_source=metric_source, odometry_noise=odometry_noise)

@@ -13,12 +13,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+from comatrack.contract import SPLITS, SUITES
 from comatrack.sim.people import Appearance
 from comatrack.sim.scene import SceneParams
 
 SCHEMA_VERSION = 1
-SUITES = ("stt", "dt", "at", "duel-static", "duel-random", "duel-competitive")
-SPLITS = ("train", "val", "test")
 OPPONENT_MODES = ("static", "random", "competitive")
 
 
