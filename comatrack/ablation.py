@@ -103,9 +103,7 @@ DESIGNS = {"grid": grid, "one-at-a-time": one_at_a_time}
 
 def ablation_table(results: Sequence[tuple[Cell, Mapping[str, Any]]]) -> str:
     """Markdown: one row per cell, SR/TR/CR with their 95 % bootstrap intervals."""
-    def cell_text(summary: Mapping[str, Any], key: str) -> str:
-        low, high = summary[f"{key}_ci"]
-        return f"{summary[key]:.1f} [{low:.1f}, {high:.1f}]"
+    from comatrack.sim.bench import interval_cell
 
     if not results:
         return ""
@@ -114,5 +112,5 @@ def ablation_table(results: Sequence[tuple[Cell, Mapping[str, Any]]]) -> str:
              "", "| perception | memory | proposer | safety | SR | TR | CR |", "|---|---|---|---|---|---|---|"]
     for cell, summary in results:
         lines.append(f"| {cell.perception} | {cell.memory} | {cell.proposer} | {cell.safety} | "
-                     f"{cell_text(summary, 'SR')} | {cell_text(summary, 'TR')} | {cell_text(summary, 'CR')} |")
+                     f"{interval_cell(summary, 'SR')} | {interval_cell(summary, 'TR')} | {interval_cell(summary, 'CR')} |")
     return "\n".join(lines) + "\n"

@@ -641,3 +641,18 @@ def test_feet_hidden_behind_a_box_that_reaches_lower() -> None:
     assert not feet_hidden(person, [np.array([70.0, 50.0, 90.0, 90.0])])  # beside the feet, not over them
     assert not feet_hidden(person, [np.array([50.0, 30.0, 90.0, 60.0])])  # ends where the person does: behind
     assert not feet_hidden(np.array([60.0, 20.0, 66.0, 95.0]), [robot])  # the person reaches lower: in front
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--families", "oracle,foo"], "unknown perception family 'foo'"),
+    (["--every", "0"], "--every must be at least 1"),
+    (["--families", "classical", "--set", "detector.nope=1"], "unknown ClassicalDetectorConfig parameter(s) nope"),
+])
+def test_eval_perception_stops_on_bad_arguments_before_rendering(flags, message, capsys, monkeypatch):
+    import comatrack.learning.perception_data as perception_data
+    from comatrack.learning.perception_eval import main
+
+    monkeypatch.setattr(perception_data, "collect", lambda *a, **k: pytest.fail("rendered frames first"))
+    with pytest.raises(SystemExit) as stop:
+        main(flags)
+    assert stop.value.code == 2 and message in capsys.readouterr().err

@@ -180,16 +180,22 @@ def stage_params(items: Sequence[str]) -> dict[str, dict[str, Any]]:
     return params
 
 
+def build_family(family: str, checkpoint: str = "", params: dict[str, dict[str, Any]] | None = None) -> tuple:
+    """The detector, embedder and grounder of ``family`` (see :func:`evaluate_family`); ``ValueError`` names
+    an unknown family or a bad parameter."""
+    if family not in FAMILIES:
+        raise ValueError(f"unknown perception family {family!r}; valid: {', '.join(FAMILIES)}")
+    weights = {"checkpoint": checkpoint} if checkpoint and family == "cnn" else {}
+    params = params or {}
+    return tuple(registry.build(kind, name, **weights, **params.get(kind, {}))
+                 for kind, name in zip(("detector", "embedder", "grounder"), FAMILIES[family]))
+
+
 def evaluate_family(frames: list, family: str, min_height: float = 8.0, checkpoint: str = "",
                     params: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
     """All figures of one family over ``frames``; ``checkpoint``: weights for the ``cnn`` family's three
     stages instead of the shipped ones; ``params``: more parameters per stage (:func:`stage_params`)."""
-    det_name, emb_name, gr_name = FAMILIES[family]
-    weights = {"checkpoint": checkpoint} if checkpoint and family == "cnn" else {}
-    params = params or {}
-    detector = registry.build("detector", det_name, **weights, **params.get("detector", {}))
-    embedder = registry.build("embedder", emb_name, **weights, **params.get("embedder", {}))
-    grounder = registry.build("grounder", gr_name, **weights, **params.get("grounder", {}))
+    detector, embedder, grounder = build_family(family, checkpoint, params)
     stats, robots = DetectionStats(), DetectionStats()
     latencies = []
     e2e = {}
@@ -236,7 +242,16 @@ def main(argv: list[str] | None = None) -> int:
                         help="a parameter of every evaluated family's detector, embedder or grounder (value as "
                         "JSON), e.g. --families cnn --set detector.feet_behind_robots=true; repeatable")
     args = parser.parse_args(argv)
-    params = stage_params(args.set)
+    families = [family.strip() for family in args.families.split(",") if family.strip()]
+    for flag in ("episodes", "every", "steps"):
+        if getattr(args, flag) < 1:
+            parser.error(f"--{flag} must be at least 1, got {getattr(args, flag)}")
+    try:  # every family's stages built once before any frame is rendered, so a bad argument stops it at once
+        params = stage_params(args.set)
+        for family in families:
+            build_family(family, args.checkpoint, params)
+    except (ValueError, KeyError, FileNotFoundError) as error:
+        parser.error(str(error.args[0] if isinstance(error, KeyError) else error))
     torch.set_num_threads(1)
     if args.frames:
         from comatrack.learning.perception_data import read_frame_cache
@@ -249,8 +264,8 @@ def main(argv: list[str] | None = None) -> int:
                          seed=args.seed)
     source = {"source": args.frames} if args.frames else {"suite": args.suite, "split": args.split}
     print(json.dumps({"frames": len(frames), **source}))
-    for family in args.families.split(","):
-        print(json.dumps(evaluate_family(frames, family.strip(), args.min_height, args.checkpoint, params)), flush=True)
+    for family in families:
+        print(json.dumps(evaluate_family(frames, family, args.min_height, args.checkpoint, params)), flush=True)
     return 0
 
 

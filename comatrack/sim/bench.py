@@ -17,7 +17,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -434,7 +434,7 @@ def write_summary(config: BenchConfig, records: list[dict[str, Any]], out: Path)
     return summary
 
 
-def interval_cell(summary: dict[str, Any], key: str) -> str:
+def interval_cell(summary: Mapping[str, Any], key: str) -> str:
     """``"value [low, high]"`` of a metric of :func:`~comatrack.sim.metrics.summarize` (one decimal)."""
     low, high = summary[f"{key}_ci"]
     return f"{summary[key]:.1f} [{low:.1f}, {high:.1f}]"
