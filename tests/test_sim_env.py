@@ -149,6 +149,22 @@ def test_duel_parallel_api_and_seed(duel_episode):
     parallel_seed_test(make, num_cycles=15)
 
 
+def test_duel_infos_give_what_track_env_infos_do(duel_episode):
+    """Masks for the ground-truth servo, each step's metric record, and the reference length at the end."""
+    env = DuelEnv(suite="duel-random", split="val", episodes=[duel_episode], image_size=(32, 24), max_steps=4)
+    observations, infos = env.reset(seed=0)
+    assert all(info["segmentation"]["front"].shape == (24, 32) for info in infos.values())
+    servo = {agent: GTServo() for agent in env.possible_agents}
+    while env.agents:
+        actions = {agent: servo[agent](observations[agent], infos[agent]) for agent in env.agents}
+        observations, _, _, _, infos = env.step(actions)
+        for info in infos.values():
+            assert set(info["step_record"]) >= {"distance", "following", "robot_contact"}
+    assert all(info["reference_length"] == duel_episode.reference_length and "outcome" in info
+               for info in infos.values())
+    env.close()
+
+
 def test_competitive_opponent_policy_is_called(duel_episode):
     from dataclasses import replace
 

@@ -17,7 +17,7 @@ from pettingzoo import ParallelEnv
 
 from comatrack.sim.env import EpisodeSet, observation_space, validate_action
 from comatrack.sim.episodes import Episode
-from comatrack.sim.metrics import OutcomeTracker
+from comatrack.sim.metrics import OutcomeTracker, StepRecord
 from comatrack.sim.rewards import OPPONENT_REWARD, TRACKER_REWARD, RewardTracker
 from comatrack.sim.sensors import CameraConfig
 from comatrack.sim.tracking import OPPONENT, TRACKER, SimConfig, TrackingSim
@@ -73,9 +73,9 @@ class DuelEnv(ParallelEnv):
         self._trackers = {agent: OutcomeTracker(cap) for agent in self.possible_agents}
         self._rewards = {TRACKER: RewardTracker(TRACKER_REWARD), OPPONENT: RewardTracker(OPPONENT_REWARD)}
         self.agents = list(self.possible_agents)
-        observations = {agent: self.sim.observe(agent)[0] for agent in self.agents}
-        infos = {agent: self._info(agent) for agent in self.agents}
-        return observations, infos
+        observed = {agent: self.sim.observe(agent) for agent in self.agents}
+        infos = {agent: self._info(agent, observed[agent][1]) for agent in self.agents}
+        return {agent: obs for agent, (obs, _) in observed.items()}, infos
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:
@@ -88,7 +88,8 @@ class DuelEnv(ParallelEnv):
         rewards, terminations, truncations, infos = {}, {}, {}, {}
         end_for_all = None
         # observe first: each front view rendered for the observation is the one the step record's metric reads
-        observations = {agent: self.sim.observe(agent)[0] for agent in self.agents}
+        observed = {agent: self.sim.observe(agent) for agent in self.agents}
+        observations = {agent: obs for agent, (obs, _) in observed.items()}
         records = {agent: self.sim.step_record(agent) for agent in self.agents}
         for agent in self.agents:
             end = self._trackers[agent].update(records[agent]) if self._trackers[agent].end_reason is None else None
@@ -97,18 +98,26 @@ class DuelEnv(ParallelEnv):
             if agent == TRACKER:
                 end_for_all = end
         for agent in self.agents:
-            infos[agent] = self._info(agent)
+            infos[agent] = self._info(agent, observed[agent][1], records[agent])
             terminations[agent] = end_for_all in ("collision", "lost", "target_stopped")
             truncations[agent] = end_for_all == "max_steps"
             if end_for_all is not None:
                 infos[agent]["outcome"] = self._trackers[agent].outcome().to_dict()
+                infos[agent]["reference_length"] = self.episode.reference_length
         if end_for_all is not None:
             self.agents = []
         return observations, rewards, terminations, truncations, infos
 
-    def _info(self, agent: str) -> dict[str, Any]:
+    def _info(self, agent: str, masks: dict[str, np.ndarray], record: StepRecord | None = None) -> dict[str, Any]:
+        """As :class:`~comatrack.sim.env.TrackEnv`'s: the privileged state, the episode, the segmentation
+        masks observed (if any) and the step's metric record."""
         info = self.sim.privileged(agent)
         info["episode_id"] = self.episode.episode_id
+        info["instruction"] = self.episode.instruction
+        if masks:
+            info["segmentation"] = dict(masks)
+        if record is not None:
+            info["step_record"] = record.to_dict()
         return info
 
     def render(self):

@@ -256,9 +256,7 @@ class TrackEnv(gym.Env):
         if self._masks:
             info["segmentation"] = dict(self._masks)
         if record is not None:
-            info["step_record"] = {"distance": record.distance, "target_pixel_fraction": record.target_pixel_fraction,
-                                   "target_stopped": record.target_stopped, "robot_contact": record.robot_contact,
-                                   "scene_contact": record.scene_contact, "following": record.following}
+            info["step_record"] = record.to_dict()
         return info
 
     def expert(self, robot: str = TRACKER, config: ExpertConfig | None = None) -> Expert:

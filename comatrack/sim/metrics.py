@@ -41,6 +41,12 @@ class StepRecord:
         return (self.distance <= FOLLOW_DISTANCE
                 and MIN_PIXEL_FRACTION < self.target_pixel_fraction < MAX_PIXEL_FRACTION)
 
+    def to_dict(self) -> dict[str, float | bool]:
+        """The fields and ``following``, as the envs' ``info["step_record"]`` gives them."""
+        return {"distance": self.distance, "target_pixel_fraction": self.target_pixel_fraction,
+                "target_stopped": self.target_stopped, "robot_contact": self.robot_contact,
+                "scene_contact": self.scene_contact, "following": self.following}
+
 
 @dataclass(frozen=True)
 class EpisodeOutcome:
