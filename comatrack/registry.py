@@ -17,6 +17,8 @@ import numbers
 from dataclasses import fields, replace
 from typing import Any, Callable, TypeVar
 
+import numpy as np
+
 KINDS: tuple[str, ...] = ("detector", "embedder", "grounder", "memory", "proposer", "safety", "controller")
 
 _REGISTRY: dict[str, dict[str, Callable[..., Any]]] = {kind: {} for kind in KINDS}
@@ -93,7 +95,7 @@ def make_config(config_type: type[C], config: C | None, overrides: dict[str, Any
 
 
 _KINDS_OF_VALUE: dict[str, tuple[str, Callable[[Any], bool]]] = {
-    "bool": ("true or false", lambda v: isinstance(v, bool) or type(v).__name__ == "bool_"),
+    "bool": ("true or false", lambda v: isinstance(v, (bool, np.bool_))),
     "int": ("an integer", lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool)),
     "float": ("a number", lambda v: isinstance(v, numbers.Real) and not isinstance(v, bool)),
     "str": ("text", lambda v: isinstance(v, str)),

@@ -165,8 +165,8 @@ def test_bench_refuses_opponent_set_without_an_opponent_policy(tmp_path, capsys)
 
 @pytest.mark.parametrize("flags, message", [
     (["--suite", "stt", "--episodes", "0"], "episodes=0 must be at least 1"),
-    (["--suite", "duel-random", "--opponent-policy", "expert"], "in duel-random the opponent is scripted"),
-    (["--suite", "stt", "--opponent-policy", "expert"], "stt has no opponent"),
+    (["--suite", "duel-random", "--opponent-policy", "expert"], "(duel-random: its opponent is scripted)"),
+    (["--suite", "stt", "--opponent-policy", "expert"], "(stt: it has no opponent)"),
     (["--suite", "dt", "--episodes-file", None], "episodes are of stt"),
 ])
 def test_bench_refuses_runs_that_would_not_do_what_they_say(tmp_path, episodes_file, capsys, flags, message):

@@ -290,10 +290,9 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
     if config.episodes is not None and config.episodes < 1:
         raise ValueError(f"episodes={config.episodes} must be at least 1 (or None: the whole split)")
     if config.opponent_policy is not None and config.suite != "duel-competitive":
-        raise ValueError(f"opponent_policy (--opponent-policy) drives the opponent of duel-competitive only; in "
-                         f"{config.suite} the opponent is scripted" if config.suite.startswith("duel") else
-                         f"opponent_policy (--opponent-policy) drives the opponent of duel-competitive only; "
-                         f"{config.suite} has no opponent")
+        why = "its opponent is scripted" if config.suite.startswith("duel") else "it has no opponent"
+        raise ValueError(f"opponent_policy (--opponent-policy) drives the opponent of duel-competitive only "
+                         f"({config.suite}: {why})")
     load_plugins(config)
     policy_spec(config.policy)
     if config.opponent_policy is not None:
