@@ -27,6 +27,8 @@ class DuelEnv(ParallelEnv):
     """Tracker versus opponent on a duel suite (``duel-static``, ``duel-random``, ``duel-competitive``).
 
     Whatever the episode's mode, here the opponent is an agent: its actions come through :meth:`step`.
+    The episode ends for both when the tracker's ends (the benchmark judges the tracker); an opponent whose
+    own episode had not ended by then is judged as at the cap (success: following on its last step).
     """
 
     metadata = {"render_modes": ["rgb_array"], "name": "comatrack_duel_v0", "render_fps": 10}
