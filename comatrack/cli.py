@@ -63,6 +63,9 @@ def _video(args: argparse.Namespace) -> int:
     env = make_env(config)
     env.max_steps_override = args.max_steps
     env.render_mode = "rgb_array"
+    if not 0 <= args.episode < len(env.episodes):
+        raise ValueError(f"--episode {args.episode} is outside [0, {len(env.episodes)}): the episodes of "
+                         f"{args.suite}/{args.split}" + (f" in {args.episodes_file}" if args.episodes_file else ""))
     policy = policy_spec(args.policy).factory(env, "tracker", ())
     obs, info = env.reset(options={"episode_index": args.episode})
     if callable(getattr(policy, "reset", None)):
@@ -228,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except (KeyError, IndexError, ValueError, FileNotFoundError) as error:
+    except (KeyError, ValueError, FileNotFoundError) as error:
         message = error.args[0] if isinstance(error, KeyError) and error.args else error
         print(f"comatrack: error: {message}", file=sys.stderr)
         return 2

@@ -13,6 +13,7 @@ policy never imports sim: it sees :class:`comatrack.contract.Observation` (or th
 from __future__ import annotations
 
 import json
+import numbers
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -55,8 +56,9 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         points = self.obstacle_points
-        if isinstance(points, bool) or not isinstance(points, int) or points < 1:
+        if isinstance(points, bool) or not isinstance(points, numbers.Integral) or points < 1:
             raise ValueError(f"obstacle_points must be an integer >= 1, got {points!r}")
+        object.__setattr__(self, "obstacle_points", int(points))
 
     @property
     def needs_segmentation(self) -> bool:

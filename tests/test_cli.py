@@ -90,7 +90,7 @@ def test_video(tmp_path, episodes_file):
 def test_video_of_an_episode_past_the_end_says_so(tmp_path, episodes_file, capsys):
     code = main(["video", "--suite", "stt", "--split", "val", "--episodes-file", str(episodes_file), "--episode", "5",
                  "--out", str(tmp_path / "ep.mp4")])
-    assert code == 2 and "episode index 5 is outside [0, 2)" in capsys.readouterr().err
+    assert code == 2 and "--episode 5 is outside [0, 2)" in capsys.readouterr().err
 
 
 def test_resume_ignores_records_of_other_episodes_or_policies(tmp_path, episodes_file):
@@ -168,6 +168,8 @@ def test_bench_refuses_opponent_set_without_an_opponent_policy(tmp_path, capsys)
     (["--suite", "duel-random", "--opponent-policy", "expert"], "(duel-random: its opponent is scripted)"),
     (["--suite", "stt", "--opponent-policy", "expert"], "(stt: it has no opponent)"),
     (["--suite", "dt", "--episodes-file", None], "episodes are of stt"),
+    (["--suite", "stt", "--episodes-file", None, "--policy", "oracle", "--set", "proposer.seek_sight=False"],
+     "PursuitConfig.seek_sight must be true or false"),
 ])
 def test_bench_refuses_runs_that_would_not_do_what_they_say(tmp_path, episodes_file, capsys, flags, message):
     flags = [str(episodes_file) if flag is None else flag for flag in flags]

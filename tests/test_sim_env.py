@@ -208,9 +208,17 @@ def test_expert_view_goals_keep_a_person_out_of_the_line_of_sight(dt_episode):
     env.close()
 
 
-def test_episodes_of_another_suite_are_refused(stt_episode, dt_episode):
+def test_episodes_of_another_suite_are_refused(stt_episode, dt_episode, duel_episode):
     with pytest.raises(ValueError, match="episodes are of stt"):
         TrackEnv(suite="dt", split="val", episodes=[dt_episode, stt_episode], sensors="none")
+    from dataclasses import replace
+
+    static = replace(duel_episode, suite="duel-static")  # DuelEnv plays any duel's episodes: both robots are agents
+    env = DuelEnv(suite="duel-random", split="val", episodes=[duel_episode, static])
+    assert len(env.episodes) == 2
+    env.close()
+    with pytest.raises(ValueError, match="episodes are of stt"):
+        DuelEnv(suite="duel-random", split="val", episodes=[stt_episode])
 
 
 def test_a_sim_config_beside_sensor_arguments_is_refused(stt_episode):

@@ -63,13 +63,15 @@ def test_paths_are_legal_and_as_cheap_as_dijkstra(seed):
         assert astar(free, start, goal, penalty if seed % 2 else None) == path
 
 
-def test_blocked_or_outside_endpoints_and_walled_off_goals_give_none():
+def test_blocked_endpoints_and_walled_off_goals_give_none_and_cells_off_the_grid_raise():
     free = np.ones((5, 7), dtype=bool)
     free[:, 3] = False  # a wall from top to bottom
     grid = SearchGrid(free)
     assert grid.path((2, 0), (2, 6)) is None
     assert grid.path((2, 3), (2, 0)) is None  # start on the wall
-    assert grid.path((2, 0), (9, 0)) is None and grid.path((-1, 0), (2, 0)) is None
+    for outside in ((9, 0), (-1, 0), (0, 7)):
+        with pytest.raises(ValueError, match="outside the"):
+            grid.path((2, 0), outside)
     path = grid.path((0, 0), (4, 2))
     assert len(path) == 5 and path_cost(path, free, np.zeros(free.shape)) == pytest.approx(2 + 2 * 2 ** 0.5)
     assert grid.path((0, 0), (4, 2), max_expansions=2) is None

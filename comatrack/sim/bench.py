@@ -155,6 +155,16 @@ def run_label(config: BenchConfig) -> str:
     return label
 
 
+def _check_buildable(config: BenchConfig) -> None:
+    """Build the run's env (with its duel-competitive opponent) and policy once, so that a bad ``--set`` item
+    stops the run with its error before any record is set aside or any worker starts."""
+    env = make_env(config)
+    try:
+        policy_spec(config.policy).factory(env, "tracker", config.overrides)
+    finally:
+        env.close()
+
+
 def _init_worker(config: BenchConfig) -> None:
     load_plugins(config)
     env = make_env(config)
@@ -298,6 +308,7 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
     if config.opponent_policy is not None:
         policy_spec(config.opponent_policy)
     opponent_overrides(config)
+    _check_buildable(config)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     with _sole_writer(out):

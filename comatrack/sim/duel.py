@@ -15,6 +15,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from comatrack.contract import SUITES
 from comatrack.sim.env import EpisodeSet, observation_space, validate_action
 from comatrack.sim.episodes import Episode
 from comatrack.sim.metrics import OutcomeTracker, StepRecord
@@ -43,7 +44,8 @@ class DuelEnv(ParallelEnv):
             raise ValueError(f"render_mode={render_mode!r} is not 'rgb_array' or None")
         self.config = SimConfig(camera=CameraConfig(width=image_size[0], height=image_size[1]), sensors=sensors,
                                 metric_source=metric_source)
-        self.episodes = EpisodeSet(suite, split, episodes, episode_count, generator_seed)
+        self.episodes = EpisodeSet(suite, split, episodes, episode_count, generator_seed,
+                                   suites=[s for s in SUITES if s.startswith("duel")])  # any duel: here all are agents
         self.render_mode = render_mode
         self.max_steps_override = max_steps
         self.possible_agents = [TRACKER, OPPONENT]

@@ -81,10 +81,11 @@ def observation_space(config: SimConfig, observe_segmentation: bool) -> spaces.D
 
 
 class EpisodeSet:
-    """The episodes an env draws from: a file, a list, or ``count`` generated on demand from a seed."""
+    """The episodes an env draws from: a file, a list, or ``count`` generated on demand from a seed.
+    Given episodes must be of ``suite``, or of one of ``suites`` where that is given."""
 
     def __init__(self, suite: str, split: str, episodes: Sequence[Episode] | str | Path | None = None,
-                 count: int = 100, seed: int = 0) -> None:
+                 count: int = 100, seed: int = 0, suites: Sequence[str] | None = None) -> None:
         if suite not in SUITES:
             raise ValueError(f"unknown suite {suite!r}; valid suites: {', '.join(SUITES)}")
         if split not in SPLITS:
@@ -97,10 +98,11 @@ class EpisodeSet:
         self._fixed = list(episodes) if episodes is not None else None
         if self._fixed is not None and not self._fixed:
             raise ValueError("the episode list is empty")
-        others = sorted({e.suite for e in self._fixed or () if e.suite != suite})
+        allowed = set(suites) if suites is not None else {suite}
+        others = sorted({e.suite for e in self._fixed or () if e.suite not in allowed})
         if others:
             raise ValueError(f"suite {suite!r} was asked for, but the episodes are of {', '.join(others)}: give "
-                             "the episodes' own suite (its metrics and opponent follow the suite)")
+                             "the episodes' own suite (the opponent an env wires follows the suite)")
         self._generated: dict[int, Episode] = {}
         self.count = len(self._fixed) if self._fixed is not None else count
 

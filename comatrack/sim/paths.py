@@ -17,7 +17,7 @@ class SearchGrid:
     """An occupancy grid prepared for repeated A* searches (8-connected, no corner cutting).
 
     ``free`` (rows, cols) bool: passable cells; ``penalty`` (same shape, >= 0) an extra cost per cell
-    entered, e.g. to keep paths away from walls. Preparing it takes about as long as a short search (the
+    entered, e.g. to keep paths away from walls, summed in float64 (whatever its dtype). Preparing it takes about as long as a short search (the
     grid padded with one blocked cell all round, as flat Python lists: scalar numpy indexing dominated
     the search's time), so build one per grid and reuse it.
     """
@@ -38,13 +38,17 @@ class SearchGrid:
 
     def path(self, start: tuple[int, int], goal: tuple[int, int],
              max_expansions: int = 200_000) -> list[tuple[int, int]] | None:
-        """Cells (row, col) from ``start`` to ``goal``, or ``None`` if unreachable within
-        ``max_expansions``. Ties in the open list break by (row, col), as flat indices order them."""
+        """Cells (row, col) from ``start`` to ``goal``, or ``None`` if either is blocked or the goal is
+        unreachable within ``max_expansions``; ``ValueError`` for a cell outside the grid. Ties in the open
+        list break by (row, col), as flat indices order them."""
+        for name, cell in (("start", start), ("goal", goal)):
+            if not (0 <= int(cell[0]) < self.shape[0] and 0 <= int(cell[1]) < self.shape[1]):
+                raise ValueError(f"{name} cell {tuple(int(v) for v in cell)} is outside the {self.shape} grid")
         width, is_free, extra = self._width, self._free, self._extra
         start_index = (int(start[0]) + 1) * width + int(start[1]) + 1
         gr, gc = int(goal[0]), int(goal[1])
         goal_index = (gr + 1) * width + gc + 1
-        if not (self._inside(start) and self._inside(goal) and is_free[start_index] and is_free[goal_index]):
+        if not (is_free[start_index] and is_free[goal_index]):
             return None
         diagonal = 2 ** 0.5 - 2
         dr, dc = abs(int(start[0]) - gr), abs(int(start[1]) - gc)
@@ -81,16 +85,13 @@ class SearchGrid:
                     heapq.heappush(heap, (new_cost + ((dr + dc) + diagonal * min(dr, dc)), new_cost, nxt))
         return None
 
-    def _inside(self, cell: tuple[int, int]) -> bool:
-        return 0 <= int(cell[0]) < self.shape[0] and 0 <= int(cell[1]) < self.shape[1]
-
 
 def astar(free: np.ndarray, start: tuple[int, int], goal: tuple[int, int],
           penalty: np.ndarray | None = None, max_expansions: int = 200_000) -> list[tuple[int, int]] | None:
     """Cells from ``start`` to ``goal`` (row, col) through ``free`` cells, or ``None`` if unreachable.
 
-    ``penalty`` (same shape, >= 0) adds a per-cell cost, e.g. to keep paths away from walls. One search;
-    for many on one grid prepare a :class:`SearchGrid` once.
+    ``penalty`` (same shape, >= 0) adds a per-cell cost, e.g. to keep paths away from walls. One search
+    (see :meth:`SearchGrid.path`); for many on one grid prepare a :class:`SearchGrid` once.
     """
     return SearchGrid(free, penalty).path(start, goal, max_expansions)
 
