@@ -107,7 +107,8 @@ def _expert_actions(env, expert, steps=150):
 
 
 def test_an_expert_never_reset_follows_the_next_episode_as_a_fresh_one(dt_episode):
-    env = TrackEnv(suite="dt", split="val", episodes=[sample_episode("dt", "val", 0, seed=0), dt_episode], sensors="none")
+    first = sample_episode("dt", "val", 0, seed=0)
+    env = TrackEnv(suite="dt", split="val", episodes=[first, dt_episode], sensors="none")
     env.reset(options={"episode_index": 0})
     kept = env.expert()  # wrapped in a lambda by a user, so nobody calls its reset
     _expert_actions(env, kept)

@@ -498,7 +498,8 @@ def run(namespace: argparse.Namespace) -> int:
     try:
         result = train(GRPOArgs(**values))
     except (ValueError, KeyError, FileNotFoundError) as error:
-        print(f"comatrack train grpo: error: {error.args[0] if isinstance(error, KeyError) else error}", file=sys.stderr)
+        message = error.args[0] if isinstance(error, KeyError) else error
+        print(f"comatrack train grpo: error: {message}", file=sys.stderr)
         return 2
     last = result["rows"][-1] if result["rows"] else {}
     print(f"trained {result['iteration']} iteration(s); last: mean return {last.get('mean_return', 'n/a')}, "

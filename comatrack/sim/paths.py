@@ -17,9 +17,9 @@ class SearchGrid:
     """An occupancy grid prepared for repeated A* searches (8-connected, no corner cutting).
 
     ``free`` (rows, cols) bool: passable cells; ``penalty`` (same shape, >= 0) an extra cost per cell
-    entered, e.g. to keep paths away from walls, summed in float64 (whatever its dtype). Preparing it takes about as long as a short search (the
-    grid padded with one blocked cell all round, as flat Python lists: scalar numpy indexing dominated
-    the search's time), so build one per grid and reuse it.
+    entered, e.g. to keep paths away from walls, summed in float64 (whatever its dtype). Preparing it
+    takes about as long as a short search (the grid padded with one blocked cell all round, as flat
+    Python lists: scalar numpy indexing dominated the search's time), so build one per grid and reuse it.
     """
 
     def __init__(self, free: np.ndarray, penalty: np.ndarray | None = None) -> None:
