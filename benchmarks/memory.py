@@ -275,8 +275,8 @@ def main() -> None:
                         "file) instead of the expert, recording what its own stages gave its memory: kalman's "
                         "replay (with the policy's memory settings) is then its closed-loop identity")
     parser.add_argument("--per-episode", action="store_true", help="print each episode's --sim metrics")
-    parser.add_argument("--against", default="", help="also replay kalman with these parameters (key=value,..., e.g. a=1,b=[1,2]) "
-                        "and compare it episode by episode with the default (with --sim)")
+    parser.add_argument("--against", default="", help="also replay kalman with these parameters (key=value,..., "
+                        "e.g. a=1,b=[1,2]) and compare it episode by episode with the default (with --sim)")
     parser.add_argument("--slips", action="store_true", help="count where kalman's lock leaves the target in --sim "
                         "episodes, by kind (with --per-episode, each one)")
     args = parser.parse_args()

@@ -156,8 +156,8 @@ def run_label(config: BenchConfig) -> str:
 
 
 def _check_buildable(config: BenchConfig) -> None:
-    """Build the run's env (with its duel-competitive opponent) and policy once, so that a bad ``--set`` item
-    stops the run with its error before any record is set aside or any worker starts."""
+    """Build the run's env (with its duel-competitive opponent) and policy once and drop them, so that a bad
+    ``--set`` item stops a run with workers before any record is set aside or any worker starts."""
     env = make_env(config)
     try:
         policy_spec(config.policy).factory(env, "tracker", config.overrides)
@@ -308,7 +308,6 @@ def run_bench(config: BenchConfig, progress: bool = True) -> dict[str, Any]:
     if config.opponent_policy is not None:
         policy_spec(config.opponent_policy)
     opponent_overrides(config)
-    _check_buildable(config)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     with _sole_writer(out):
@@ -341,12 +340,28 @@ def _run(config: BenchConfig, out: Path, progress: bool) -> dict[str, Any]:
         done = _done(log, lambda index: episode_fingerprint(probe.episodes[index]), total, run_label(config))
     finally:
         probe.close()
+    todo = [i for i in range(total) if i not in done]
+    in_process = config.workers == 1 or len(todo) <= 1
+    try:
+        # the env and policy are built before any record moves, so a bad --set item stops the run harmlessly
+        if in_process:
+            _init_worker(config)
+        else:
+            _check_buildable(config)
+        return _run_episodes(config, out, progress, log, total, done, todo, in_process)
+    finally:
+        env = _WORKER.pop("env", None)
+        if env is not None:
+            env.close()
+
+
+def _run_episodes(config: BenchConfig, out: Path, progress: bool, log: Path, total: int,
+                  done: dict[int, dict[str, Any]], todo: list[int], in_process: bool) -> dict[str, Any]:
     if log.exists() and len(log.read_text().splitlines()) != len(done):
         # records of other episode content, another policy or beyond --episodes: set the file aside (under
         # a name no earlier set-aside has), keep what still holds
         log.replace(_free_name(log.with_suffix(".jsonl.old")))
         log.write_text("".join(json.dumps(done[i]) + "\n" for i in sorted(done)))
-    todo = [i for i in range(total) if i not in done]
     bar = None
     if progress:
         from tqdm import tqdm
@@ -361,14 +376,10 @@ def _run(config: BenchConfig, out: Path, progress: bool) -> dict[str, Any]:
             if bar is not None:
                 bar.update(1)
 
-        if config.workers == 1 or len(todo) <= 1:
-            _init_worker(config)
-            try:
-                with one_torch_thread():
-                    for index in todo:
-                        record(_worker_run(index))
-            finally:
-                _WORKER.pop("env").close()
+        if in_process:
+            with one_torch_thread():
+                for index in todo:
+                    record(_worker_run(index))
         else:
             # one BLAS/OpenMP thread per worker (spawned workers read it at import): workers x threads
             # beyond the cores stalls torch stages. The caller's environment is restored afterwards.

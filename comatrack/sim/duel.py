@@ -16,9 +16,9 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from comatrack.contract import SUITES
-from comatrack.sim.env import EpisodeSet, observation_space, validate_action
+from comatrack.sim.env import EpisodeSet, agent_info, observation_space, validate_action
 from comatrack.sim.episodes import Episode
-from comatrack.sim.metrics import OutcomeTracker, StepRecord
+from comatrack.sim.metrics import OutcomeTracker
 from comatrack.sim.rewards import OPPONENT_REWARD, TRACKER_REWARD, RewardTracker
 from comatrack.sim.sensors import CameraConfig
 from comatrack.sim.tracking import OPPONENT, TRACKER, SimConfig, TrackingSim
@@ -78,7 +78,7 @@ class DuelEnv(ParallelEnv):
         self._rewards = {TRACKER: RewardTracker(TRACKER_REWARD), OPPONENT: RewardTracker(OPPONENT_REWARD)}
         self.agents = list(self.possible_agents)
         observed = {agent: self.sim.observe(agent) for agent in self.agents}
-        infos = {agent: self._info(agent, observed[agent][1]) for agent in self.agents}
+        infos = {agent: agent_info(self.sim, agent, self.episode, observed[agent][1], None) for agent in self.agents}
         return {agent: obs for agent, (obs, _) in observed.items()}, infos
 
     def step(self, actions: dict[str, Any]):
@@ -102,7 +102,7 @@ class DuelEnv(ParallelEnv):
             if agent == TRACKER:
                 end_for_all = end
         for agent in self.agents:
-            infos[agent] = self._info(agent, observed[agent][1], records[agent])
+            infos[agent] = agent_info(self.sim, agent, self.episode, observed[agent][1], records[agent])
             terminations[agent] = end_for_all in ("collision", "lost", "target_stopped")
             truncations[agent] = end_for_all == "max_steps"
             if end_for_all is not None:
@@ -111,18 +111,6 @@ class DuelEnv(ParallelEnv):
         if end_for_all is not None:
             self.agents = []
         return observations, rewards, terminations, truncations, infos
-
-    def _info(self, agent: str, masks: dict[str, np.ndarray], record: StepRecord | None = None) -> dict[str, Any]:
-        """As :class:`~comatrack.sim.env.TrackEnv`'s: the privileged state, the episode, the segmentation
-        masks observed (if any) and the step's metric record."""
-        info = self.sim.privileged(agent)
-        info["episode_id"] = self.episode.episode_id
-        info["instruction"] = self.episode.instruction
-        if masks:
-            info["segmentation"] = dict(masks)
-        if record is not None:
-            info["step_record"] = record.to_dict()
-        return info
 
     def render(self):
         if self.render_mode != "rgb_array":

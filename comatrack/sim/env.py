@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import string
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -22,7 +22,7 @@ from gymnasium import spaces
 
 from comatrack.sim.episodes import SPLITS, SUITES, Episode, load_episodes, packaged_episodes
 from comatrack.sim.expert import Expert, ExpertConfig
-from comatrack.sim.metrics import OutcomeTracker
+from comatrack.sim.metrics import OutcomeTracker, StepRecord
 from comatrack.sim.opponents import RandomOpponent, StaticOpponent
 from comatrack.sim.rewards import TRACKER_REWARD, RewardTracker
 from comatrack.sim.tracking import OPPONENT, TRACKER, SimConfig, TrackingSim
@@ -57,6 +57,20 @@ def _extrinsics_space() -> spaces.Box:
     low[:3, :3], high[:3, :3] = -1.0 - 1e-6, 1.0 + 1e-6
     low[:3, 3], high[:3, 3] = -MOUNT_LIMIT, MOUNT_LIMIT
     return spaces.Box(np.tile(low, (4, 1, 1)), np.tile(high, (4, 1, 1)), dtype=np.float64)
+
+
+def agent_info(sim: TrackingSim, robot: str, episode: Episode, masks: Mapping[str, np.ndarray],
+               record: StepRecord | None) -> dict[str, Any]:
+    """A robot's ``info``: the privileged state, the episode's id and instruction, the segmentation masks
+    rendered with its observation (if any) and the step's metric record (after a step)."""
+    info = sim.privileged(robot)
+    info["episode_id"] = episode.episode_id
+    info["instruction"] = episode.instruction
+    if masks:
+        info["segmentation"] = dict(masks)
+    if record is not None:
+        info["step_record"] = record.to_dict()
+    return info
 
 
 def observation_space(config: SimConfig, observe_segmentation: bool) -> spaces.Dict:
@@ -250,15 +264,9 @@ class TrackEnv(gym.Env):
         info["segmentation"] = dict(masks)
         return policy(obs, info)
 
-    def _info(self, record) -> dict[str, Any]:
-        info = self.sim.privileged(TRACKER)
-        info["episode_id"] = self.episode.episode_id
+    def _info(self, record: StepRecord | None) -> dict[str, Any]:
+        info = agent_info(self.sim, TRACKER, self.episode, self._masks, record)
         info["episode_index"] = self.episode_index
-        info["instruction"] = self.episode.instruction
-        if self._masks:
-            info["segmentation"] = dict(self._masks)
-        if record is not None:
-            info["step_record"] = record.to_dict()
         return info
 
     def expert(self, robot: str = TRACKER, config: ExpertConfig | None = None) -> Expert:

@@ -15,7 +15,7 @@ from comatrack.geometry import wrap_angle
 from comatrack.sim import instructions
 from comatrack.sim.episodes import SPLITS, SUITES, Episode, OpponentSpec, PersonSpec
 from comatrack.sim.paths import path_length, plan_path, segment_clear
-from comatrack.sim.people import COLOURS, PERSON_RADIUS, SKIN_TONES, Appearance
+from comatrack.sim.people import COLOURS, PEOPLE_KEEP_AWAY, PERSON_RADIUS, SKIN_TONES, Appearance
 from comatrack.sim.scene import Scene, SceneParams, generate_scene
 
 SCENE_SEED_BASE = {"train": 0, "val": 1_000_000, "test": 2_000_000}
@@ -74,7 +74,7 @@ def _target(scene: Scene, rng: np.random.Generator) -> tuple[PersonSpec, np.ndar
                 continue
             if _room_of(scene, goal) == _room_of(scene, position) and rng.random() < 0.7:
                 continue  # prefer routes that turn through doorways
-            path = plan_path(scene, position, goal, PERSON_RADIUS + 0.05, keep_away=0.6)
+            path = plan_path(scene, position, goal, PERSON_RADIUS + 0.05, keep_away=PEOPLE_KEEP_AWAY)
             if path is None or path_length(np.vstack(polyline + [path[1:]])) > budget:
                 continue
             waypoints.append(goal)

@@ -13,6 +13,8 @@ from comatrack.sim.scene import Scene
 
 PERSON_RADIUS = 0.18
 """Collision radius of a person (m); with the robot's 0.3 m a bump puts the bases 0.48 m apart."""
+PEOPLE_KEEP_AWAY = 0.6
+"""Metres from walls that people's paths keep where they can (:func:`~comatrack.sim.paths.keep_away_penalty`)."""
 
 COLOURS: dict[str, tuple[float, float, float]] = {
     "red": (0.85, 0.10, 0.10),

@@ -18,7 +18,7 @@ from comatrack.geometry import relative_pose, rotation, world_to_body, wrap_angl
 from comatrack.sim.episodes import Episode, PersonSpec
 from comatrack.sim.metrics import StepRecord
 from comatrack.sim.paths import SearchGrid, keep_away_penalty
-from comatrack.sim.people import PERSON_RADIUS, Walker
+from comatrack.sim.people import PEOPLE_KEEP_AWAY, PERSON_RADIUS, Walker
 from comatrack.sim.robot import RobotBase
 from comatrack.sim.scene import Scene, generate_scene
 from comatrack.sim.sensors import (CameraConfig, LidarConfig, camera_infos, lidar_rays, projection_matrix,
@@ -29,7 +29,6 @@ TRACKER, OPPONENT = "tracker", "opponent"
 ROBOT_COLOURS = {TRACKER: (0.85, 0.85, 0.88), OPPONENT: (0.95, 0.45, 0.05)}
 SENSOR_MODES = ("all", "front", "lidar", "none")
 METRIC_SOURCES = ("segmentation", "analytic")
-PEOPLE_KEEP_AWAY = 0.6  # m: people's paths keep this far from walls where they can (paths.keep_away_penalty)
 
 
 @dataclass(frozen=True)
