@@ -56,7 +56,9 @@ class PursuitConfig:
     sight_clearance: float = 0.2
     """Clearance (m) of a viewpoint's sight line from the lidar returns (a view past a wall's edge)."""
     target_radius: float = 0.45
-    """Lidar returns within this distance (m) of the target are its own body, not walls."""
+    """Lidar returns within this distance (m) of the target, anywhere on its way from the believed
+    position to the predicted one, are its own body, not walls (a target walking away must not hide
+    the point it walks to)."""
     wall_gap: float = 0.6
     """Neighbouring lidar returns at most this far apart (m) are joined into a wall."""
 
@@ -185,7 +187,8 @@ class PursuitProposer:
         lidar, angles = np.asarray(inputs.lidar, float).reshape(-1), np.asarray(inputs.lidar_angles, float).reshape(-1)
         if lidar.size == 0 or lidar.shape != angles.shape:
             return None
-        walls = wall_segments(lidar, angles, inputs.lidar_max_range, cfg.wall_gap, target, cfg.target_radius)
+        walls = wall_segments(lidar, angles, inputs.lidar_max_range, cfg.wall_gap, np.stack([position, target]),
+                              cfg.target_radius)
         distance = float(np.linalg.norm(target))
         if distance <= cfg.target_radius:
             return None

@@ -20,7 +20,8 @@ def wall_segments(ranges: np.ndarray, angles: np.ndarray, max_range: float, max_
     """Wall segments (S, 2, 2) joining neighbouring lidar returns (in ray order, wrapping around).
 
     Rays that hit nothing (``>= max_range`` or not finite) break the chain, as do returns within
-    ``ignore_radius`` of the point ``ignore`` (2,) (e.g. the target's own body)."""
+    ``ignore_radius`` of ``ignore``: a point (2,), or a segment (2, 2) from one point to another (e.g. the
+    target's own body, over the path it walks from where it is to where it is predicted)."""
     r = np.asarray(ranges, dtype=float).reshape(-1)
     a = np.asarray(angles, dtype=float).reshape(-1)
     if r.shape != a.shape:
@@ -30,7 +31,11 @@ def wall_segments(ranges: np.ndarray, angles: np.ndarray, max_range: float, max_
     hit = np.isfinite(r) & np.isfinite(a) & (r >= 0) & (r < max_range)
     points = np.column_stack([np.where(hit, r, 0.0) * np.cos(a), np.where(hit, r, 0.0) * np.sin(a)])
     if ignore is not None and ignore_radius > 0:
-        hit &= np.hypot(*(points - np.asarray(ignore, float).reshape(1, 2)).T) > ignore_radius
+        ends = np.asarray(ignore, float)
+        if ends.shape not in ((2,), (2, 2)):
+            raise ValueError(f"ignore must be a point (2,) or a segment (2, 2), got shape {ends.shape}")
+        ends = ends.reshape(-1, 2)
+        hit &= point_segment_distance(points, ends[:1], ends[-1:])[0] > ignore_radius
     order = np.argsort(a, kind="stable")
     points, hit = points[order], hit[order]
     nxt = np.roll(np.arange(len(points)), -1)
