@@ -11,6 +11,7 @@ import pytest
 from comatrack.contract import Detection, MemoryOutput, TargetMemory
 from comatrack.memory import KalmanMemory, KalmanMemoryConfig, NoneMemory, NoneMemoryConfig
 from comatrack.memory.evaluation import Episode, evaluate, run_memory
+from comatrack.memory.kalman import fuse_views
 from comatrack.memory.synthetic import Noise, Walker, appearance, line, render, static_robot
 from comatrack.registry import build, names
 
@@ -490,6 +491,32 @@ def test_a_batch_of_states_moves_to_the_robot_frame_as_one_state_at_a_time() -> 
             assert np.array_equal(part[k], single)
 
 
+# -- view fusion and unusable floor points -----------------------------------------------------------------
+def _seen(xy, view: str, score: float) -> Detection:
+    return Detection(view=view, box=np.array([0.0, 0.0, 10.0, 10.0]), score=score, floor_xy=np.array(xy, float),
+                     floor_cov=np.eye(2) * 0.01)
+
+
+def test_view_fusion_takes_at_most_one_detection_per_view() -> None:
+    # two people 0.6 m apart in the front view, both 0.3 m from one left-view detection between them
+    dets = [_seen([1.0, 1.0], "left", 0.9), _seen([1.0, 1.3], "front", 0.8), _seen([1.0, 0.7], "front", 0.7)]
+    fused, scores = fuse_views(dets, np.array([0.1, 0.2, 0.3]), merge_distance=0.35)
+    assert len(fused) == 2 and scores.tolist() == [0.2, 0.3]
+    np.testing.assert_allclose(fused[0].floor_xy, [1.0, 1.15])  # the left one with the nearer front one
+    np.testing.assert_array_equal(fused[1].floor_xy, [1.0, 0.7])  # the other front one stays itself
+
+
+def test_detections_with_non_finite_floor_points_are_left_out() -> None:
+    memory = KalmanMemory(birth_density=0.0)
+    people = [_seen([2.0, 0.5], "front", 0.9), _seen([2.0, -0.5], "front", 0.8)]
+    for _ in range(4):
+        out = memory.update(people, None, np.zeros(3))
+    broken = [replace(people[0], floor_xy=np.array([np.nan, 2.0])), replace(people[1], floor_cov=np.full((2, 2), np.inf))]
+    for _ in range(4):
+        out = memory.update(people + broken, None, np.zeros(3))
+    assert len(memory.tracks) == 2 and np.all(np.isfinite(out.target.position))
+
+
 # -- invalid parameters -----------------------------------------------------------------------------------
 @pytest.mark.parametrize("field, value", [
     ("dt", 0.0), ("process_noise", -1.0), ("measurement_std", float("nan")), ("gate_chi2", 0.0),
@@ -498,7 +525,7 @@ def test_a_batch_of_states_moves_to_the_robot_frame_as_one_state_at_a_time() -> 
     ("coast_velocity_decay", 1.2), ("selection", "nearest"), ("reacquire_threshold", -0.1),
     ("merge_distance", -1.0), ("confidence_rate", 0.0), ("grounding_margin", 0.0), ("reid_speed", 0.0),
     ("ambiguity_d2", 0.0), ("ambiguity_hold", -1), ("ambiguity_max_unseen", 0), ("lock_settle", -2),
-    ("generic_appearance", "yes"),
+    ("generic_appearance", "yes"), ("dt", float("inf")), ("gate_chi2", float("inf")), ("n_init", np.float64(3.0)),
 ])
 def test_invalid_kalman_parameters_raise(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):
@@ -512,6 +539,11 @@ def test_invalid_kalman_parameters_raise(field: str, value: object) -> None:
 def test_invalid_none_parameters_raise(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):
         NoneMemoryConfig(**{field: value})
+
+
+def test_numpy_scalars_are_valid_parameters() -> None:
+    config = KalmanMemoryConfig(n_init=np.int64(2), max_age=np.int32(20), gate_chi2=np.float32(6.0))
+    assert KalmanMemory(config).config.n_init == 2
 
 
 def test_invalid_reset_and_odometry_raise() -> None:

@@ -34,10 +34,11 @@ class _Snapshot:
 
 def fuse_views(detections: Sequence[Detection], grounding: np.ndarray, merge_distance: float
                ) -> tuple[list[Detection], np.ndarray]:
-    """Drop detections without a floor point and fuse same-label detections from *different* views closer
-    than ``merge_distance`` (m): the higher-scored one is kept, with the covariance-weighted floor point and
-    the larger grounder score."""
-    keep = [i for i, d in enumerate(detections) if d.floor_xy is not None]
+    """Drop detections without a usable floor point (none, or a non-finite point or covariance) and fuse
+    same-label detections from *different* views closer than ``merge_distance`` (m): the higher-scored one
+    is kept, with the covariance-weighted floor point and the larger grounder score. A fused group holds
+    at most one detection per view (the nearest to the kept one)."""
+    keep = [i for i, d in enumerate(detections) if _usable_floor(d)]
     dets = [detections[i] for i in keep]
     scores = np.asarray(grounding, dtype=float)[keep] if len(keep) else np.zeros(0)
     if merge_distance <= 0 or len(dets) < 2 or len({d.view for d in dets}) < 2:
@@ -56,7 +57,7 @@ def fuse_views(detections: Sequence[Detection], grounding: np.ndarray, merge_dis
         if not alive[i]:
             continue
         alive[i] = False
-        near = list(np.flatnonzero(alive & close[i]))
+        near = _one_per_view(np.flatnonzero(alive & close[i]), distance[i], views)
         det, g = dets[i], scores[i]
         if near:
             group = [i, *near]
@@ -72,6 +73,24 @@ def fuse_views(detections: Sequence[Detection], grounding: np.ndarray, merge_dis
         out_d.append(det)
         out_g.append(g)
     return out_d, np.asarray(out_g, dtype=float)
+
+
+def _usable_floor(detection: Detection) -> bool:
+    """Whether a detection has a finite floor point and, if any, a finite floor covariance."""
+    if detection.floor_xy is None or not np.all(np.isfinite(np.asarray(detection.floor_xy, dtype=float))):
+        return False
+    return detection.floor_cov is None or bool(np.all(np.isfinite(np.asarray(detection.floor_cov, dtype=float))))
+
+
+def _one_per_view(candidates: np.ndarray, distance: np.ndarray, views: np.ndarray) -> list[int]:
+    """Of the ``candidates`` (indices, ascending) to join a detection, the nearest of each view
+    (``distance`` (N,) m to the detection, ``views`` (N,) codes), in ascending index order."""
+    if len(set(views[candidates].tolist())) == len(candidates):
+        return candidates.tolist()
+    chosen: dict[int, int] = {}
+    for k in sorted(candidates.tolist(), key=lambda k: distance[k]):
+        chosen.setdefault(int(views[k]), k)
+    return sorted(chosen.values())
 
 
 def _codes(names: list[str]) -> np.ndarray:
