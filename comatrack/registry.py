@@ -94,10 +94,20 @@ def make_config(config_type: type[C], config: C | None, overrides: dict[str, Any
     return replace(base, **overrides) if overrides else base  # type: ignore[type-var]
 
 
+def is_integer(value: Any) -> bool:
+    """Whether ``value`` is an integer, a numpy one too (not a bool)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+
+
+def is_finite_number(value: Any) -> bool:
+    """Whether ``value`` is a finite real number, a numpy one too (not a bool)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and bool(np.isfinite(value))
+
+
 _KINDS_OF_VALUE: dict[str, tuple[str, Callable[[Any], bool]]] = {
     "bool": ("true or false", lambda v: isinstance(v, (bool, np.bool_))),
-    "int": ("an integer", lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool)),
-    "float": ("a number", lambda v: isinstance(v, numbers.Real) and not isinstance(v, bool)),
+    "int": ("an integer", is_integer),
+    "float": ("a number", lambda v: isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_))),
     "str": ("text", lambda v: isinstance(v, str)),
 }
 """What a simply annotated config field accepts (``X | None`` also takes ``None``); other annotations are

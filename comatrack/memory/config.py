@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, fields, replace
 
 from comatrack.contract import CONTROL_DT
+from comatrack.registry import is_finite_number as _finite
+from comatrack.registry import is_integer
 
 SELECTIONS: tuple[str, ...] = ("auto", "grounding", "first_in_view")
 """How the target is locked: ``grounding`` (described instruction: highest grounder score), ``first_in_view``
@@ -14,27 +16,27 @@ as soon as the grounder's scores of one step differ, else first-in-view)."""
 
 def _positive(cfg: object, *names: str) -> None:
     for name in names:
-        if not getattr(cfg, name) > 0:
-            raise ValueError(f"{name} must be > 0, got {getattr(cfg, name)!r}")
+        if not (_finite(getattr(cfg, name)) and getattr(cfg, name) > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {getattr(cfg, name)!r}")
 
 
 def _non_negative(cfg: object, *names: str) -> None:
     for name in names:
-        if not getattr(cfg, name) >= 0:
-            raise ValueError(f"{name} must be >= 0, got {getattr(cfg, name)!r}")
+        if not (_finite(getattr(cfg, name)) and getattr(cfg, name) >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0, got {getattr(cfg, name)!r}")
 
 
 def _unit(cfg: object, *names: str, open_low: bool = False) -> None:
     for name in names:
         value = getattr(cfg, name)
-        if not ((0 < value <= 1) if open_low else (0 <= value <= 1)):
+        if not (_finite(value) and ((0 < value <= 1) if open_low else (0 <= value <= 1))):
             raise ValueError(f"{name} must be in {'(0' if open_low else '[0'}, 1], got {value!r}")
 
 
 def _integers(cfg: object, *names: str, minimum: int = 1) -> None:
     for name in names:
         value = getattr(cfg, name)
-        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        if not is_integer(value) or value < minimum:
             raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
 
 
@@ -251,9 +253,6 @@ class NoneMemoryConfig:
     """Velocity uncertainty (m/s) reported in the belief covariance (velocity is unknown, reported 0)."""
     grounding_tie_tol: float = 1e-3
     """Scores closer than this to the best are a tie, broken by the smallest bearing (first in view)."""
-    lock_settle: int = 5
-    """Steps at the episode start during which a first-in-view lock may still move to a track born in them
-    with a smaller bearing at birth (the first-in-view person may be missed in the very first frame)."""
     window: int = 10
     """Number k of past beliefs returned in ``MemoryOutput.window``."""
 

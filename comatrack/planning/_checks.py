@@ -2,41 +2,43 @@
 
 from __future__ import annotations
 
-import math
 from typing import Sequence
+
+from comatrack.registry import is_finite_number as _real
+from comatrack.registry import is_integer as _integer
 
 
 def positive(name: str, value: float) -> None:
     """Require a finite ``value > 0``."""
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+    if not (_real(value) and value > 0):
         raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
 
 
 def non_negative(name: str, value: float) -> None:
     """Require a finite ``value >= 0``."""
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+    if not (_real(value) and value >= 0):
         raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
 
 
 def positive_int(name: str, value: int) -> None:
     """Require an integer ``value >= 1``."""
-    if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+    if not (_integer(value) and value >= 1):
         raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
 
 
 def non_negative_int(name: str, value: int) -> None:
     """Require an integer ``value >= 0``."""
-    if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
+    if not (_integer(value) and value >= 0):
         raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
 
 
 def positive_vector(name: str, value: Sequence[float], length: int) -> None:
     """Require ``length`` finite entries, each > 0."""
-    if len(value) != length or not all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in value):
+    if len(value) != length or not all(_real(v) and v > 0 for v in value):
         raise ValueError(f"{name} must be {length} finite numbers > 0, got {value!r}")
 
 
 def non_negative_vector(name: str, value: Sequence[float], length: int) -> None:
     """Require ``length`` finite entries, each >= 0."""
-    if len(value) != length or not all(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 for v in value):
+    if len(value) != length or not all(_real(v) and v >= 0 for v in value):
         raise ValueError(f"{name} must be {length} finite numbers >= 0, got {value!r}")
