@@ -339,6 +339,21 @@ def test_fallback_uses_previous_plan_when_still_clear(mpc: MPCSafetyFilter) -> N
     assert np.allclose(plan.velocities, shift_velocities(first.velocities, CFG.replan_dt, CFG.dt))
 
 
+def test_a_robot_velocity_of_the_wrong_shape_brakes_and_says_why(mpc: MPCSafetyFilter) -> None:
+    mpc.reset()
+    plan = mpc.certify(rollout(np.tile([1.0, 0.0, 0.0], (5, 1))), RobotState(np.zeros(2)), Obstacles(None, np.zeros((0, 2))))
+    assert not plan.success and plan.source == "brake" and np.all(np.isfinite(plan.velocities))
+    assert "shape (3,)" in mpc.last_info["reason"]
+
+
+def test_a_target_inside_the_robot_does_not_push_it_back(mpc: MPCSafetyFilter) -> None:
+    mpc.reset()
+    forward = rollout(np.tile([0.8, 0.0, 0.0], (5, 1)))
+    at_robot = TargetBelief(np.zeros(2), np.zeros(2), np.eye(4) * 0.01, True, 0, 1.0)
+    plan = mpc.certify(forward, RobotState(np.array([0.8, 0.0, 0.0])), Obstacles(None, np.zeros((0, 2)), at_robot))
+    assert plan.success and np.allclose(plan.velocities, waypoints_to_velocities(forward, CFG.dt))
+
+
 def test_previous_plan_rejected_when_no_longer_clear(mpc: MPCSafetyFilter) -> None:
     mpc.reset()
     state = RobotState(np.array([1.0, 0.0, 0.0]))

@@ -346,6 +346,11 @@ def predicted_opponent(opponent: OpponentBelief, times: np.ndarray, config: MPCC
     return centres, np.maximum(np.minimum(radii, now), contact)
 
 
+MIN_TARGET_RADIUS = 0.01
+"""The smallest target keep-out radius (m) :func:`moving_discs` keeps (the target is nearer than this
+only when perception puts it inside the robot)."""
+
+
 def predicted_target(target: TargetBelief, times: np.ndarray, config: MPCConfig) -> tuple[np.ndarray, float]:
     """Constant-velocity prediction of the target: centres (K, 2) at ``times`` (K,) s and the keep-out
     radius (m), ``target_distance`` or, when the target is nearer now, its current distance."""
@@ -358,12 +363,14 @@ def predicted_target(target: TargetBelief, times: np.ndarray, config: MPCConfig)
 def moving_discs(obstacles: Obstacles, times: np.ndarray, config: MPCConfig) -> list[tuple[np.ndarray, np.ndarray] | None]:
     """The ``MOVING_DISCS`` predicted discs in keep-out row order, the opponent's then the target's, each as
     centres (K, 2) m and radii (K,) m at ``times`` (K,) s, or ``None`` when absent (the target also when
-    ``target_distance`` is 0)."""
+    ``target_distance`` is 0, or when it stands within ``MIN_TARGET_RADIUS`` of the robot: a disc that
+    small keeps nothing out, and its row, linearised about a point on the robot, would push it back)."""
     opponent = None if obstacles.opponent is None else predicted_opponent(obstacles.opponent, times, config)
     target = None
     if obstacles.target is not None and config.target_distance > 0:
         centres, radius = predicted_target(obstacles.target, times, config)
-        target = (centres, np.full(len(centres), radius))
+        if radius >= MIN_TARGET_RADIUS:
+            target = (centres, np.full(len(centres), radius))
     return [opponent, target]
 
 
@@ -878,7 +885,10 @@ class MPCSafetyFilter:
         w = np.asarray(waypoints, dtype=float)
         if w.shape != (cfg.horizon, 3) or not np.all(np.isfinite(w)):
             return None, {"reason": f"proposal must be finite with shape ({cfg.horizon}, 3), got {w.shape}", "iterations": 0}
-        if not np.all(np.isfinite(np.asarray(state.velocity, dtype=float))):
+        velocity = np.asarray(state.velocity, dtype=float)
+        if velocity.shape != (3,):
+            return None, {"reason": f"robot velocity must have shape (3,), got {velocity.shape}", "iterations": 0}
+        if not np.all(np.isfinite(velocity)):
             return None, {"reason": "robot velocity is not finite", "iterations": 0}
         opp = obstacles.opponent
         if opp is not None and not (np.all(np.isfinite(opp.position)) and np.all(np.isfinite(opp.velocity))
@@ -1018,7 +1028,8 @@ class MPCSafetyFilter:
     def _fallback(self, state: RobotState, obstacles: Obstacles, waypoints: np.ndarray) -> CertifiedPlan:
         """The previous certified plan shifted by ``replan_dt`` if it is still clear, else a brake."""
         cfg = self.config
-        v0 = np.nan_to_num(np.asarray(state.velocity, dtype=float).reshape(3), nan=0.0, posinf=0.0, neginf=0.0)
+        velocity = np.asarray(state.velocity, dtype=float).reshape(-1)
+        v0 = np.nan_to_num(velocity, nan=0.0, posinf=0.0, neginf=0.0) if velocity.shape == (3,) else np.zeros(3)
         v0 = np.clip(v0, -np.asarray(cfg.max_speed), np.asarray(cfg.max_speed))
         try:
             proposal = waypoints_to_velocities(np.asarray(waypoints, dtype=float).reshape(cfg.horizon, 3), cfg.dt)
