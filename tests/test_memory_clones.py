@@ -383,6 +383,10 @@ def test_episodes_round_trip_through_npz_and_relabel(tmp_path) -> None:
     same = [o.target.position for o in run_memory(KalmanMemory(), back, selection="first_in_view")]
     ref = [o.target.position for o in run_memory(KalmanMemory(), episode, selection="first_in_view")]
     np.testing.assert_array_equal(np.array(same), np.array(ref))
+    # an episode without true target positions comes back without them (its metrics read them elsewhere)
+    unknown = replace(episode, target_xy=None)
+    save_episodes(path, [unknown])
+    assert load_episodes(path)[0].target_xy is None
     # relabelling by position: the target's detections stay 0, nothing is within 0.6 m of the far person
     labels = {d.extra["gt_id"] for dets in relabel(back, 0.6).detections for d in dets}
     assert labels <= {0, None} and 0 in labels

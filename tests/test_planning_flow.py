@@ -200,6 +200,9 @@ def test_condition_layout_and_bad_input() -> None:
     nan_belief = TargetBelief(np.array([np.nan, 0.0]), np.zeros(2), np.eye(4), True, 0, 1.0)
     with pytest.raises(ValueError, match=r"window\[1\]\.position"):
         encode_condition(inputs(window=(belief(), nan_belief)), config)
+    unsized = OpponentBelief(np.array([1.0, 1.0]), np.zeros(2), np.eye(4) * 0.01, True, 0, radius=float("nan"))
+    with pytest.raises(ValueError, match="opponent.radius"):
+        encode_condition(inputs(opponent=unsized), config)
 
 
 def test_condition_window_equals_the_per_belief_features_bit_for_bit() -> None:

@@ -114,6 +114,26 @@ def test_walls_join_neighbouring_returns_and_block_sight_between_rays() -> None:
     assert len(wall_segments(body, ANGLES, 8.0, ignore=np.array([2.0, 0.0]), ignore_radius=0.45)) == 0
 
 
+def test_walls_leave_out_the_returns_along_an_ignored_segment() -> None:
+    body = scan([((2.0, -0.2), (2.0, 0.2))])
+    # the body at x = 2 is 1 m from the point (3, 0) but 0 m from the segment (2, 0) -> (3, 0)
+    assert len(wall_segments(body, ANGLES, 8.0, ignore=np.array([3.0, 0.0]), ignore_radius=0.45)) > 0
+    assert len(wall_segments(body, ANGLES, 8.0, ignore=np.array([[2.0, 0.0], [3.0, 0.0]]), ignore_radius=0.45)) == 0
+    with pytest.raises(ValueError, match="ignore"):
+        wall_segments(body, ANGLES, 8.0, ignore=np.zeros(3), ignore_radius=0.45)
+
+
+def test_a_target_walking_away_does_not_hide_where_it_walks_to() -> None:
+    # a target at 2 m walking straight away at 1 m/s: predicted 1 s ahead at 3 m, behind its own body
+    body = scan([((1.8, -0.2), (1.8, 0.2))])
+    walking = ProposerInput((belief(2.0, 0.0, vx=1.0),), None, body, ANGLES, 8.0)
+    assert PursuitProposer().sight_plan(walking) is None
+    assert np.allclose(PursuitProposer().propose(walking), PursuitProposer(seek_sight=False).propose(walking))
+    # someone else standing there still hides it
+    other = scan([((1.8, -0.2), (1.8, 0.2)), ((2.5, -0.2), (2.5, 0.2))])
+    assert PursuitProposer().sight_plan(ProposerInput((belief(3.5, 0.0),), None, other, ANGLES, 8.0)) is not None
+
+
 def test_wall_end_points_hold_every_end_point_and_list_a_chains_joints_once() -> None:
     walls = wall_segments(scan([((1.0, -3.0), (1.0, 0.3)), ((3.0, 1.0), (5.0, 1.0))]), ANGLES, 8.0)
     points = wall_end_points(walls)
@@ -172,6 +192,13 @@ def test_flow_defers_to_the_pursuit_viewpoint_only_while_walls_hide_the_target()
     assert sighted.propose_stochastic([hidden], noise_std=0.1).waypoints.shape == (1, 5, 3)
     with pytest.raises(ValueError, match="PursuitConfig"):
         FlowProposerConfig(sight={"follow_distance": 2.0})
+    # the viewpoint ranking's per-episode state starts afresh with the proposer's
+    watching = FlowProposer(FlowProposerConfig(n_steps=3, condition=condition, sight=PursuitConfig()), model=model)
+    opponent = OpponentBelief(np.array([1.0, 1.0]), np.zeros(2), np.eye(4) * 0.01, True, 0)
+    watching.propose(ProposerInput(hidden.window, opponent, wall, ANGLES, 8.0))
+    assert watching._sight.opponent_seen
+    watching.reset()
+    assert not watching._sight.opponent_seen and watching._sight.steps == 0
 
 
 def test_ibvs_servo_signs() -> None:

@@ -198,7 +198,8 @@ def save_episodes(path: str, episodes: Sequence[Episode]) -> None:
         people = [[[_jsonable(k), np.asarray(v, dtype=float).tolist()] for k, v in p.items()]
                   for p in (ep.people_xy or [])]
         header = {"steps": len(ep), "target_id": _jsonable(ep.target_id), "detections": meta,
-                  "people_xy": people if ep.people_xy is not None else None}
+                  "people_xy": people if ep.people_xy is not None else None,
+                  "has_target_xy": ep.target_xy is not None}
         arrays.update({f"{e}_header": np.array(json.dumps(header)), f"{e}_embedding": emb, f"{e}_box": box,
                        f"{e}_floor_xy": xy, f"{e}_floor_cov": cov, f"{e}_odometry": np.asarray(ep.odometry),
                        f"{e}_target_xy": (np.full((len(ep), 2), np.nan) if ep.target_xy is None
@@ -230,8 +231,9 @@ def load_episodes(path: str) -> list[Episode]:
             grounding = [flat[a:b].copy() for a, b in zip(bounds[:-1], bounds[1:])]
             people = header["people_xy"]
             people_xy = None if people is None else [{k: np.asarray(v, dtype=float) for k, v in p} for p in people]
-            out.append(Episode(dets, grounding, data[f"{e}_odometry"].copy(), header["target_id"],
-                               data[f"{e}_target_xy"].copy(), people_xy))
+            target_xy = data[f"{e}_target_xy"].copy() if header.get("has_target_xy", True) else None
+            out.append(Episode(dets, grounding, data[f"{e}_odometry"].copy(), header["target_id"], target_xy,
+                               people_xy))
     return out
 
 

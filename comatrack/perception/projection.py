@@ -117,7 +117,9 @@ def _reached(origin: np.ndarray, directions: np.ndarray, distance: float) -> np.
 
 @dataclass(frozen=True)
 class LidarRefiner:
-    """Replaces an image-based floor point's range by the lidar's when a ray hits the object.
+    """Replaces an image-based floor point by the lidar's when a ray hits the object: the body centre
+    ``body_radius`` behind the struck surface's mean range, at the surface's mean bearing (its range and
+    its bearing both come from the lidar, so a body only partly struck is placed toward the struck part).
 
     The returns inside the box's bearing and within ``window`` of the image estimate are split into
     surfaces at range gaps wider than a body (``2 body_radius``). The body is the nearest surface, unless

@@ -106,7 +106,8 @@ def _opponent_features(opponent: OpponentBelief | None) -> np.ndarray:
     pos = _finite("opponent.position", opponent.position).reshape(2)
     vel = _finite("opponent.velocity", opponent.velocity).reshape(2)
     std = _std(opponent.covariance, "opponent.covariance")
-    return np.concatenate([[1.0], pos, vel, std, [float(opponent.radius)]])
+    radius = _finite("opponent.radius", opponent.radius).reshape(1)
+    return np.concatenate([[1.0], pos, vel, std, radius])
 
 
 def lidar_sectors(ranges: np.ndarray, angles: np.ndarray, max_range: float, bins: int) -> np.ndarray:

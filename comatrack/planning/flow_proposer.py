@@ -103,6 +103,8 @@ class FlowProposer:
         """Re-seed the sampler (``seed`` defaults to the config's)."""
         self._generator = torch.Generator().manual_seed(self.config.seed if seed is None else int(seed))
         self.last_error = None
+        if self._sight is not None:
+            self._sight.reset()  # its steps and whether an opponent was seen are per episode
 
     def encode(self, inputs: Sequence[ProposerInput]) -> torch.Tensor:
         """Conditions (B, D) of a batch of inputs (raises ``ValueError`` on bad input)."""
