@@ -123,15 +123,17 @@ def test_walls_leave_out_the_returns_along_an_ignored_segment() -> None:
         wall_segments(body, ANGLES, 8.0, ignore=np.zeros(3), ignore_radius=0.45)
 
 
-def test_a_target_walking_away_does_not_hide_where_it_walks_to() -> None:
+def test_with_the_body_sweep_a_target_walking_away_does_not_hide_where_it_walks_to() -> None:
     # a target at 2 m walking straight away at 1 m/s: predicted 1 s ahead at 3 m, behind its own body
     body = scan([((1.8, -0.2), (1.8, 0.2))])
     walking = ProposerInput((belief(2.0, 0.0, vx=1.0),), None, body, ANGLES, 8.0)
-    assert PursuitProposer().sight_plan(walking) is None
-    assert np.allclose(PursuitProposer().propose(walking), PursuitProposer(seek_sight=False).propose(walking))
+    sweep = PursuitProposer(body_sweep=True)
+    assert sweep.sight_plan(walking) is None
+    assert np.allclose(sweep.propose(walking), PursuitProposer(seek_sight=False).propose(walking))
+    assert PursuitProposer().sight_plan(walking) is not None  # without it: a viewpoint beside its path
     # someone else standing there still hides it
     other = scan([((1.8, -0.2), (1.8, 0.2)), ((2.5, -0.2), (2.5, 0.2))])
-    assert PursuitProposer().sight_plan(ProposerInput((belief(3.5, 0.0),), None, other, ANGLES, 8.0)) is not None
+    assert sweep.sight_plan(ProposerInput((belief(3.5, 0.0),), None, other, ANGLES, 8.0)) is not None
 
 
 def test_wall_end_points_hold_every_end_point_and_list_a_chains_joints_once() -> None:

@@ -40,9 +40,10 @@ class FlowProposerConfig:
     condition: ConditionConfig = field(default_factory=ConditionConfig)
     """Condition layout, used when the checkpoint does not carry one."""
     seek_sight: bool = True
-    """While lidar walls hide the predicted target, :meth:`FlowProposer.propose` returns the ``pursuit``
-    plan to a viewpoint (:meth:`~comatrack.planning.pursuit.PursuitProposer.sight_plan`) instead of a flow
-    sample; with a clear view the plan is the flow's. :meth:`FlowProposer.propose_stochastic` never
+    """While lidar walls hide the predicted target (its own body too, unless ``sight.body_sweep``),
+    :meth:`FlowProposer.propose` returns the ``pursuit`` plan to a viewpoint
+    (:meth:`~comatrack.planning.pursuit.PursuitProposer.sight_plan`) instead of a flow sample; with a
+    clear view the plan is the flow's. :meth:`FlowProposer.propose_stochastic` never
     defers (GRPO trains the flow alone)."""
     sight: PursuitConfig = field(default_factory=lambda: PursuitConfig(follow_distance=2.25,
                                                                        opponent_follow_distance=None))

@@ -56,9 +56,17 @@ class PursuitConfig:
     sight_clearance: float = 0.2
     """Clearance (m) of a viewpoint's sight line from the lidar returns (a view past a wall's edge)."""
     target_radius: float = 0.45
-    """Lidar returns within this distance (m) of the target, anywhere on its way from the believed
-    position to the predicted one, are its own body, not walls (a target walking away must not hide
-    the point it walks to)."""
+    """Lidar returns within this distance (m) of the predicted target are its own body, not walls (with
+    ``body_sweep``, within it of its whole way there from the believed position)."""
+    body_sweep: bool = False
+    """Leave out the returns along the target's way from its believed position to the predicted one,
+    not only those round the predicted point. Off (the shipped presets' behaviour), a target walking
+    away from the robot at 0.3 m/s or more hides its own predicted position, so pursuit heads for a
+    viewpoint beside its path, and the ``flow`` proposer defers to that plan: on 30-54 % of the steps of
+    ``learned`` val episodes, about none in STT with the sweep. The ``learned`` preset with the sweep
+    (``flow``'s ``sight``), 40 val episodes each: DT SR 72.5 -> 80.0 (7 gained, 4 lost), AT 57.5 ->
+    42.5 (1 gained, 7 lost): the viewpoint plan, which keeps nearer the target than the flow does,
+    helps among look-alikes (docs/experiments.md, "Results": the target's own body)."""
     wall_gap: float = 0.6
     """Neighbouring lidar returns at most this far apart (m) are joined into a wall."""
 
@@ -93,8 +101,8 @@ class PursuitProposer:
     """Waypoint ``k``: step toward the point the distance of :meth:`advance` short of the predicted target
     on the line from the previous waypoint, at most ``max_speed * dt`` per step, heading turned toward the
     target at most ``max_yaw_rate * dt`` per step. With ``seek_sight``, while lidar walls hide the target
-    (predicted ``H * dt`` ahead) the waypoints step toward the nearest viewpoint instead (still turning
-    toward the target). No usable target belief: stand still."""
+    (predicted ``H * dt`` ahead; its own body counts unless ``body_sweep``) the waypoints step toward the
+    nearest viewpoint instead (still turning toward the target). No usable target belief: stand still."""
 
     def __init__(self, config: PursuitConfig | None = None, **overrides: Any) -> None:
         self.config = make_config(PursuitConfig, config, overrides)
@@ -187,8 +195,8 @@ class PursuitProposer:
         lidar, angles = np.asarray(inputs.lidar, float).reshape(-1), np.asarray(inputs.lidar_angles, float).reshape(-1)
         if lidar.size == 0 or lidar.shape != angles.shape:
             return None
-        walls = wall_segments(lidar, angles, inputs.lidar_max_range, cfg.wall_gap, np.stack([position, target]),
-                              cfg.target_radius)
+        body = np.stack([position, target]) if cfg.body_sweep else target
+        walls = wall_segments(lidar, angles, inputs.lidar_max_range, cfg.wall_gap, body, cfg.target_radius)
         distance = float(np.linalg.norm(target))
         if distance <= cfg.target_radius:
             return None
