@@ -179,6 +179,42 @@ def test_bench_refuses_runs_that_would_not_do_what_they_say(tmp_path, episodes_f
     assert (tmp_path / "episodes.jsonl").read_text() == "{}\n" and not list(tmp_path.glob("*.old*"))
 
 
+@pytest.mark.parametrize("policy", ["expert", "gt-servo"])
+def test_bench_refuses_set_items_for_a_policy_without_stages(tmp_path, episodes_file, capsys, policy):
+    code = main(["bench", "--suite", "stt", "--episodes-file", str(episodes_file), "--policy", policy,
+                 "--set", "memory=none", "--out", str(tmp_path), "--quiet"])
+    assert code == 2 and f"policy {policy!r} has no stages" in capsys.readouterr().err
+
+
+def test_the_summary_names_the_split_of_an_episodes_file(tmp_path, episodes_file):
+    summary = run_bench(BenchConfig(suite="stt", policy="expert", episodes=1, episodes_file=str(episodes_file),
+                                    out=str(tmp_path)), progress=False)
+    assert summary["split"] == "val" and summary["episodes_file"] == str(episodes_file)
+
+
+def test_a_pipeline_preset_without_its_plugin_names_the_plugin(monkeypatch):
+    from comatrack.sim import bench
+
+    # as in a session that has not imported comatrack.pipelines
+    monkeypatch.setattr(bench, "RESOLVERS", [])
+    monkeypatch.setattr(bench, "POLICIES", {k: v for k, v in POLICIES.items() if k in ("expert", "expert-view", "gt-servo")})
+    with pytest.raises(KeyError, match="plugins=\\('comatrack.pipelines',\\)"):
+        bench.policy_spec("classical")
+
+
+def test_evaluate_refuses_an_oracle_policy_on_an_env_without_segmentation(episodes_file):
+    from comatrack.policy import TrackingPolicy
+    from comatrack.sim import TrackEnv
+    from comatrack.sim.bench import evaluate
+
+    env = TrackEnv(suite="stt", split="val", episodes=episodes_file, max_steps=2)
+    try:
+        with pytest.raises(ValueError, match="observe_segmentation=True"):
+            evaluate(env, TrackingPolicy("oracle"), 1)
+    finally:
+        env.close()
+
+
 def test_the_summary_names_the_opponent_that_played():
     from comatrack.sim.bench import opponent_label
 

@@ -24,6 +24,7 @@ import numpy as np
 from comatrack.dispatch import cpu_dispatch
 from comatrack.sim.baselines import GTServo
 from comatrack.sim.env import TrackEnv
+from comatrack.sim.episodes import load_episodes
 from comatrack.sim.expert import Expert, ExpertConfig
 from comatrack.sim.metrics import outcome_from_dict, summarize
 from comatrack.sim.tracking import OPPONENT
@@ -41,16 +42,31 @@ class PolicySpec:
     observe_segmentation: bool = False
 
 
-def _expert(view_goals: bool) -> PolicySpec:
+def _without_stages(name: str, overrides: tuple[str, ...]) -> None:
+    """Refuse ``--set`` items for a policy that has no stages to set (they would be ignored)."""
+    if overrides:
+        raise ValueError(f"policy {name!r} has no stages, so --set {' '.join(overrides)} cannot apply; "
+                         "--set takes a pipeline policy (a preset such as learned, or a config file)")
+
+
+def _expert(name: str, view_goals: bool) -> PolicySpec:
     """The privileged expert (1.25 m behind the target as a competing opponent, else 2.25 m)."""
-    return PolicySpec(lambda env, robot, overrides: Expert(env.sim, robot, ExpertConfig(
-        follow_distance=2.25 if robot != OPPONENT else 1.25, view_goals=view_goals)), sensors="none")
+    def build(env: TrackEnv, robot: str, overrides: tuple[str, ...]) -> Policy:
+        _without_stages(name, overrides)
+        return Expert(env.sim, robot, ExpertConfig(follow_distance=2.25 if robot != OPPONENT else 1.25,
+                                                   view_goals=view_goals))
+    return PolicySpec(build, sensors="none")
+
+
+def _gt_servo(env: TrackEnv, robot: str, overrides: tuple[str, ...]) -> Policy:
+    _without_stages("gt-servo", overrides)
+    return GTServo()
 
 
 POLICIES: dict[str, PolicySpec] = {
-    "expert": _expert(view_goals=False),
-    "expert-view": _expert(view_goals=True),
-    "gt-servo": PolicySpec(lambda env, robot, overrides: GTServo(), sensors="front"),
+    "expert": _expert("expert", view_goals=False),
+    "expert-view": _expert("expert-view", view_goals=True),
+    "gt-servo": PolicySpec(_gt_servo, sensors="front"),
 }
 RESOLVERS: list[Callable[[str], "PolicySpec | None"]] = []
 """Callables that map a policy name (e.g. a config file path) to a spec, tried after ``POLICIES``."""
@@ -68,8 +84,10 @@ def policy_spec(name: str) -> PolicySpec:
         spec = resolve(name)
         if spec is not None:
             return spec
+    hint = "" if RESOLVERS else (" (the pipeline presets and policy config files need "
+                                 "plugins=('comatrack.pipelines',), which the comatrack command passes)")
     raise KeyError(f"unknown policy {name!r}; valid policies: {', '.join(sorted(POLICIES))} "
-                   "or a policy config file")
+                   f"or a policy config file{hint}")
 
 
 @dataclass(frozen=True)
@@ -242,6 +260,10 @@ def evaluate(env: TrackEnv | Sequence[TrackEnv], policy: Policy, episodes: int, 
     ``policy`` in this process; returns the :func:`~comatrack.sim.metrics.summarize` metrics (SR/TR/CR
     with 95 % intervals)."""
     envs = [env] if isinstance(env, TrackEnv) else list(env)
+    if getattr(getattr(policy, "config", None), "needs_segmentation", False) and not all(
+            e.config.observe_segmentation for e in envs):
+        raise ValueError("the policy's detector reads segmentation masks (oracle): build the env with "
+                         "observe_segmentation=True")
     with one_torch_thread():
         records = [run_episode(e, policy, index) for e in envs for index in range(episodes)]
     return summarize([outcome_from_dict(r) for r in records], [int(r["reference_length"]) for r in records],
@@ -439,13 +461,22 @@ def run_environment(records: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
     return environment
 
 
+def run_split(config: BenchConfig) -> str:
+    """The split a run's episodes come from: ``config.split``, or that of its ``episodes_file``'s episodes
+    (their splits joined by ``+`` if they mix)."""
+    if config.episodes_file is None:
+        return config.split
+    return "+".join(sorted({episode.split for episode in load_episodes(config.episodes_file)}))
+
+
 def write_summary(config: BenchConfig, records: list[dict[str, Any]], out: Path) -> dict[str, Any]:
     """Write ``summary.json`` (metrics, run label and :func:`run_environment`: the package versions and
     CPU are this process's, while a resumed run may hold records made elsewhere) and ``summary.md``;
     returns the summary."""
     outcomes = [outcome_from_dict(r) for r in records]
     metrics = summarize(outcomes, [int(r["reference_length"]) for r in records], seed=config.seed)
-    summary = {"suite": config.suite, "split": config.split, "policy": config.policy, "label": run_label(config),
+    summary = {"suite": config.suite, "split": run_split(config), "policy": config.policy, "label": run_label(config),
+               "episodes_file": config.episodes_file,
                "overrides": list(config.overrides),
                "opponent_overrides": list(opponent_overrides(config)) if config.suite == "duel-competitive" else [],
                "opponent_policy": opponent_label(config),
