@@ -149,7 +149,7 @@ class Observation:
             if stack is not None and len(stack) not in (0, len(VIEWS)):
                 raise ValueError(f"observation {key} holds {len(stack)} views, expected {len(VIEWS)} ({', '.join(VIEWS)})")
         images = {} if rgb is None or len(rgb) == 0 else {view: rgb[i] for i, view in enumerate(VIEWS)}
-        segmentation = None if seg is None else {view: seg[i] for i, view in enumerate(VIEWS)}
+        segmentation = None if seg is None or len(seg) == 0 else {view: seg[i] for i, view in enumerate(VIEWS)}
         return cls(
             images=images,
             lidar=np.asarray(data["lidar"], dtype=float),

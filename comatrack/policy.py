@@ -191,16 +191,27 @@ class DebugRecord:
 
 
 class TrackingPolicy:
-    """A tracking pipeline built from a :class:`PolicyConfig` (or a preset name).
+    """A tracking pipeline built from a :class:`PolicyConfig` (or a preset name, or a dict laid out as a config file).
 
     ``reset(instruction)`` starts an episode; ``act(observation)`` returns the normalised action (3,)
     and stores a :class:`DebugRecord` in ``last_debug``. Called as ``policy(obs, info)`` it fits
     ``comatrack bench`` and gymnasium loops (the instruction is read from the observation).
     """
 
-    def __init__(self, config: PolicyConfig | str = "classical", stages: Mapping[str, Any] | None = None) -> None:
+    def __init__(self, config: PolicyConfig | str | Mapping[str, Any] = "classical",
+                 stages: Mapping[str, Any] | None = None) -> None:
         _import_stages()
-        self.config = preset(config) if isinstance(config, str) else config
+        if isinstance(config, str):
+            config = preset(config)
+        elif isinstance(config, Mapping):
+            config = PolicyConfig.from_dict(config)
+        elif not isinstance(config, PolicyConfig):
+            raise TypeError(f"config must be a PolicyConfig, a preset name or a dict, got {type(config).__name__}")
+        self.config = config
+        unknown = sorted(set(stages or {}) - {slot for slot, _ in SLOTS})
+        if unknown:
+            raise ValueError(f"stages has unknown slot(s) {', '.join(unknown)}; "
+                             f"slots: {', '.join(slot for slot, _ in SLOTS)}")
         built: dict[str, Any] = {}
         for slot, kind in SLOTS:
             if stages and slot in stages:
@@ -276,7 +287,7 @@ class TrackingPolicy:
                         "image_size": None if camera is None else (camera.width, camera.height)}
         inputs = ProposerInput(memory.window, memory.opponent, obs.lidar, obs.lidar_angles, obs.lidar_max_range,
                                features)
-        proposed = np.asarray(timed("proposer", self.proposer.propose, inputs), dtype=float)
+        proposed = _checked_plan(timed("proposer", self.proposer.propose, inputs))
         target = memory.target if memory.target is not None and memory.target.visible else None
         obstacles = Obstacles(memory.opponent, self._obstacle_points(obs), target)
         certified = timed("safety", self.safety.certify, proposed, RobotState(self._velocity), obstacles)
@@ -296,7 +307,14 @@ class TrackingPolicy:
             return f"lidar has shape {lidar.shape} but its angles have {np.asarray(obs.lidar_angles).shape}"
         if not np.all(np.isfinite(lidar)):
             return "lidar contains NaN or inf"
-        if not np.all(np.isfinite(np.asarray(obs.odometry, dtype=float))):
+        if not np.all(np.isfinite(np.asarray(obs.lidar_angles, dtype=float))):
+            return "lidar_angles contains NaN or inf"
+        if not (np.isfinite(obs.lidar_max_range) and obs.lidar_max_range > 0):
+            return f"lidar_max_range must be finite and > 0, got {obs.lidar_max_range!r}"
+        odometry = np.asarray(obs.odometry, dtype=float)
+        if odometry.shape != (3,):
+            return f"odometry has shape {odometry.shape}, expected (3,) (x, y, yaw)"
+        if not np.all(np.isfinite(odometry)):
             return "odometry contains NaN or inf"
         missing = [view for view in VIEWS if view not in obs.images or view not in obs.cameras]
         if missing:
@@ -319,6 +337,22 @@ class TrackingPolicy:
         action = np.zeros(3)
         self.last_debug = DebugRecord([], np.zeros(0), None, None, None, action, timings, safe_stop=reason)
         return action
+
+
+def _checked_plan(plan: Any) -> np.ndarray:
+    """A proposer's output as waypoints (H, 3), or ``ValueError`` saying what is wrong with it (the policy
+    then stops with that reason instead of handing the safety filter garbage)."""
+    try:
+        waypoints = None if plan is None else np.asarray(plan, dtype=float)
+    except (TypeError, ValueError):
+        waypoints = None
+    if waypoints is None:
+        raise ValueError(f"the proposer returned {type(plan).__name__}, not waypoints (H, 3)")
+    if waypoints.ndim != 2 or waypoints.shape[0] < 1 or waypoints.shape[1] != 3:
+        raise ValueError(f"the proposer returned an array of shape {waypoints.shape}, not waypoints (H, 3)")
+    if not np.all(np.isfinite(waypoints)):
+        raise ValueError("the proposer returned waypoints with NaN or inf")
+    return waypoints
 
 
 def load_policy_config(spec: str) -> PolicyConfig:

@@ -71,7 +71,8 @@ def make_config(config_type: type[C], config: C | None, overrides: dict[str, Any
     Stages take ``(config=None, **overrides)`` through this, so a registry ``build`` can pass plain
     keyword parameters. Unknown names raise ``ValueError`` listing the valid ones, and so does a value of
     the wrong kind for a ``bool``, ``int``, ``float`` or ``str`` field (e.g. the text ``"False"`` for a
-    switch, which would count as on); value checks run in the config's ``__post_init__``.
+    switch, which would count as on) or a non-sequence for a ``tuple`` field (a list is taken as the
+    tuple); value checks run in the config's ``__post_init__``.
     """
     base = config if config is not None else config_type()
     if not isinstance(base, config_type):
@@ -83,10 +84,20 @@ def make_config(config_type: type[C], config: C | None, overrides: dict[str, Any
                          f"valid: {', '.join(sorted(valid))}")
     annotations = {f.name: f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
                    for f in fields(config_type)}  # type: ignore[arg-type]
+    overrides = dict(overrides)
     for name, value in overrides.items():
         optional = annotations[name].endswith(" | None")
-        expected = _KINDS_OF_VALUE.get(annotations[name].removesuffix(" | None"))
-        if expected is None or (optional and value is None):
+        annotation = annotations[name].removesuffix(" | None")
+        if optional and value is None:
+            continue
+        if annotation.startswith("tuple["):
+            if not isinstance(value, (tuple, list, np.ndarray)) or np.ndim(value) == 0:
+                raise ValueError(f"{config_type.__name__}.{name} must be a list of values (e.g. [1, 2]), "
+                                 f"got {value!r} ({type(value).__name__})")
+            overrides[name] = tuple(value)  # a config file's or --set's list; the frozen config keeps a tuple
+            continue
+        expected = _KINDS_OF_VALUE.get(annotation)
+        if expected is None:
             continue
         kind, accepts = expected
         if not accepts(value):

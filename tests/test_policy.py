@@ -8,6 +8,7 @@ import pytest
 from comatrack import registry
 from comatrack.contract import N_WAYPOINTS, Obstacles, ProposerInput, RobotState, TargetBelief
 from comatrack.planning.kinematics import rollout
+from comatrack.planning.pursuit import PursuitProposer
 from comatrack.policy import PolicyConfig, StageSpec, TrackingPolicy, load_policy, preset
 from comatrack.sim.env import TrackEnv
 
@@ -159,4 +160,45 @@ def test_act_survives_missing_view_and_nan_lidar(stt_episode):
     assert np.all(policy({"lidar": []}) == 0) and "malformed" in policy.last_debug.safe_stop
     policy(obs)
     assert policy.last_debug.safe_stop is None
+    for broken, reason in ((dict(obs, odometry=obs["odometry"][:2]), "odometry has shape (2,)"),
+                           (dict(obs, lidar_angles=np.full_like(obs["lidar_angles"], np.nan)), "lidar_angles"),
+                           (dict(obs, lidar_max_range=np.array([np.nan])), "lidar_max_range"),
+                           (dict(obs, segmentation=np.zeros((0, 96, 128), np.int32)), None)):
+        assert np.all(np.isfinite(policy(broken)))  # never raises, after a good step too
+        assert (policy.last_debug.safe_stop is None) if reason is None else (reason in policy.last_debug.safe_stop)
     env.close()
+
+
+class Broken:
+    """A user's proposer that returns ``plan`` whatever it is given."""
+
+    def __init__(self, plan):
+        self.plan = plan
+
+    def propose(self, inputs: ProposerInput):
+        return self.plan
+
+
+@pytest.mark.parametrize("plan, reason", [(None, "returned NoneType"), (np.zeros((3, 3, 1)), "shape (3, 3, 1)"),
+                                          (np.zeros(15), "shape (15,)"), (np.full((5, 3), np.nan), "NaN")])
+def test_a_proposer_that_returns_no_waypoints_stops_the_policy_saying_so(stt_episode, plan, reason):
+    env = TrackEnv(suite="stt", split="val", episodes=[stt_episode], max_steps=5)
+    obs, _ = env.reset(seed=0)
+    policy = TrackingPolicy("classical", stages={"proposer": Broken(plan)})
+    policy.reset()
+    assert np.all(policy(obs) == 0) and reason in policy.last_debug.safe_stop
+    env.close()
+
+
+def test_a_policy_is_built_from_a_dict_and_refuses_unknown_stage_slots():
+    assert isinstance(TrackingPolicy({**preset("classical").to_dict(), "proposer": "pursuit"}).proposer, PursuitProposer)
+    with pytest.raises(ValueError, match="unknown slot.*propser"):
+        TrackingPolicy("classical", stages={"propser": StandStill()})
+    with pytest.raises(TypeError, match="config must be"):
+        TrackingPolicy(3)
+
+
+def test_a_list_of_values_needs_a_list_and_becomes_a_tuple():
+    with pytest.raises(ValueError, match="PursuitConfig.sight_radii must be a list of values"):
+        load_policy("oracle", ["proposer.sight_radii=5"])
+    assert load_policy("oracle", ["proposer.sight_radii=[2, 3]"]).proposer.config.sight_radii == (2, 3)
