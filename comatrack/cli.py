@@ -120,7 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="run a policy over a suite and write SR/TR/CR")
     _episode_source(bench)
     bench.add_argument("--policy", default="expert",
-                       help="expert, gt-servo, classical, oracle, learned or a policy config file (.json/.yaml)")
+                       help="expert, expert-view, gt-servo, classical, oracle, learned or a policy config file "
+                            "(.json/.yaml)")
     bench.add_argument("--set", action="append", default=[], metavar="SLOT=NAME",
                        help="swap a stage (proposer=flow) or set a parameter (proposer.follow_distance=2.0)")
     bench.add_argument("--opponent-policy", default=None,

@@ -33,13 +33,15 @@ def _check_kind(kind: str) -> dict[str, Callable[..., Any]]:
     return _REGISTRY[kind]
 
 
-def register(kind: str, name: str) -> Callable[[T], T]:
-    """Class decorator registering a stage factory under ``kind``/``name``."""
+def register(kind: str, name: str, overwrite: bool = False) -> Callable[[T], T]:
+    """Class decorator registering a stage factory under ``kind``/``name``; a name taken by another factory
+    raises ``ValueError`` unless ``overwrite`` (e.g. a notebook cell run again, which defines a new class)."""
     table = _check_kind(kind)
 
     def decorator(factory: T) -> T:
-        if name in table and table[name] is not factory:
-            raise ValueError(f"{kind} {name!r} is already registered to {table[name]!r}")
+        if name in table and table[name] is not factory and not overwrite:
+            raise ValueError(f"{kind} {name!r} is already registered to {table[name]!r} "
+                             "(register(..., overwrite=True) replaces it)")
         table[name] = factory  # type: ignore[assignment]
         return factory
 

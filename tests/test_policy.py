@@ -135,6 +135,17 @@ def test_registered_custom_stage_is_used(stt_episode):
     env.close()
 
 
+def test_a_taken_name_is_refused_unless_overwritten():
+    class Again(StandStill):
+        """The same stage defined again (a notebook cell run twice)."""
+
+    registry.register("proposer", "test-again")(StandStill)
+    with pytest.raises(ValueError, match="already registered.*overwrite=True"):
+        registry.register("proposer", "test-again")(Again)
+    registry.register("proposer", "test-again", overwrite=True)(Again)
+    assert registry.lookup("proposer", "test-again") is Again
+
+
 def test_the_learned_preset_stops_clear_of_the_success_bands_floor():
     """A proposal that drives into a target standing 2 m ahead: the ``learned`` preset's safety filter stops
     it past the 1.0 m below which a stopped target fails the episode, with room for its floor points' bias."""

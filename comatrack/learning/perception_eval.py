@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from comatrack import registry
-from comatrack.contract import Detection
+from comatrack.contract import SPLITS, SUITES, Detection
 from comatrack.perception.common import box_iou
 from comatrack.perception.oracle import OracleDetector, mask_boxes, seg_label
 from comatrack.policy import parse_value
@@ -224,11 +224,17 @@ def evaluate_family(frames: list, family: str, min_height: float = 8.0, checkpoi
     return out
 
 
+def _json_numbers(row: dict[str, Any]) -> dict[str, Any]:
+    """``row`` with NaN (a metric with nothing to measure) as ``None``, so the line is strict JSON."""
+    return {k: None if isinstance(v, float) and v != v else v for k, v in row.items()}
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``comatrack eval-perception`` entry point; prints one JSON line per family."""
-    parser = argparse.ArgumentParser(prog="eval-perception", description=__doc__.splitlines()[0])
-    parser.add_argument("--suite", default="dt")
-    parser.add_argument("--split", default="val")
+    """``comatrack eval-perception`` entry point; prints one JSON line per family (``null`` where a metric
+    has nothing to measure)."""
+    parser = argparse.ArgumentParser(prog="comatrack eval-perception", description=__doc__.splitlines()[0])
+    parser.add_argument("--suite", default="dt", choices=SUITES)
+    parser.add_argument("--split", default="val", choices=SPLITS)
     parser.add_argument("--episodes", type=int, default=40, help="episodes rendered")
     parser.add_argument("--every", type=int, default=4, help="keep every n-th control step")
     parser.add_argument("--steps", type=int, default=60, help="control steps per episode")
@@ -265,7 +271,8 @@ def main(argv: list[str] | None = None) -> int:
     source = {"source": args.frames} if args.frames else {"suite": args.suite, "split": args.split}
     print(json.dumps({"frames": len(frames), **source}))
     for family in families:
-        print(json.dumps(evaluate_family(frames, family, args.min_height, args.checkpoint, params)), flush=True)
+        row = evaluate_family(frames, family, args.min_height, args.checkpoint, params)
+        print(json.dumps(_json_numbers(row)), flush=True)
     return 0
 
 

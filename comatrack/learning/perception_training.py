@@ -677,7 +677,7 @@ def train(args: TrainArgs, log=print) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """``comatrack train-perception`` entry point: flags mirror :class:`TrainArgs`."""
-    parser = argparse.ArgumentParser(prog="train-perception", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="comatrack train-perception", description=__doc__.splitlines()[0])
     for f in fields(TrainArgs):
         default = f.default
         parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(default), default=default)
