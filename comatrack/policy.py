@@ -111,13 +111,16 @@ class PolicyConfig:
         return cls.from_dict(data)
 
     def with_overrides(self, overrides: Sequence[str]) -> "PolicyConfig":
-        """Apply ``slot=name`` (swap a stage; naming the stage already there keeps its parameters) or
-        ``slot.param=value`` (set a parameter, value as JSON)."""
+        """Apply ``slot=name`` (swap a stage; naming the stage already there keeps its parameters),
+        ``slot.param=value`` (set a parameter, value as JSON) or ``obstacle_points=N``."""
         config = self
         for item in overrides:
             key, sep, raw = item.partition("=")
             if not sep:
                 raise ValueError(f"override {item!r} must look like slot=name or slot.param=value")
+            if key.strip() == "obstacle_points":
+                config = replace(config, obstacle_points=parse_value(raw))
+                continue
             slot, _, param = key.strip().partition(".")
             if slot not in dict(SLOTS):
                 raise ValueError(f"unknown stage slot {slot!r}; valid: {', '.join(name for name, _ in SLOTS)}")

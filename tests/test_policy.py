@@ -209,6 +209,12 @@ def test_a_policy_is_built_from_a_dict_and_refuses_unknown_stage_slots():
         TrackingPolicy(3)
 
 
+def test_the_obstacle_point_count_is_set_like_a_stage_parameter():
+    assert load_policy("classical", ["obstacle_points=12"]).config.obstacle_points == 12
+    with pytest.raises(ValueError, match="obstacle_points"):
+        load_policy("classical", ["obstacle_points=0"])
+
+
 def test_a_list_of_values_needs_a_list_and_becomes_a_tuple():
     with pytest.raises(ValueError, match="PursuitConfig.sight_radii must be a list of values"):
         load_policy("oracle", ["proposer.sight_radii=5"])

@@ -1026,7 +1026,8 @@ class MPCSafetyFilter:
         return projected
 
     def _fallback(self, state: RobotState, obstacles: Obstacles, waypoints: np.ndarray) -> CertifiedPlan:
-        """The previous certified plan shifted by ``replan_dt`` if it is still clear, else a brake."""
+        """The previous plan (certified, or itself a fallback) shifted by ``replan_dt`` if it is still clear
+        and reachable from the current velocity, else a brake."""
         cfg = self.config
         velocity = np.asarray(state.velocity, dtype=float).reshape(-1)
         v0 = np.nan_to_num(velocity, nan=0.0, posinf=0.0, neginf=0.0) if velocity.shape == (3,) else np.zeros(3)
