@@ -194,7 +194,8 @@ class DebugRecord:
 
 
 class TrackingPolicy:
-    """A tracking pipeline built from a :class:`PolicyConfig` (or a preset name, or a dict laid out as a config file).
+    """A tracking pipeline built from a :class:`PolicyConfig` (or a preset name, or a dict laid out as a
+    config file).
 
     ``reset(instruction)`` starts an episode; ``act(observation)`` returns the normalised action (3,)
     and stores a :class:`DebugRecord` in ``last_debug``. Called as ``policy(obs, info)`` it fits

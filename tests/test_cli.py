@@ -197,7 +197,8 @@ def test_a_pipeline_preset_without_its_plugin_names_the_plugin(monkeypatch):
 
     # as in a session that has not imported comatrack.pipelines
     monkeypatch.setattr(bench, "RESOLVERS", [])
-    monkeypatch.setattr(bench, "POLICIES", {k: v for k, v in POLICIES.items() if k in ("expert", "expert-view", "gt-servo")})
+    stageless = {k: v for k, v in POLICIES.items() if k in ("expert", "expert-view", "gt-servo")}
+    monkeypatch.setattr(bench, "POLICIES", stageless)
     with pytest.raises(KeyError, match="plugins=\\('comatrack.pipelines',\\)"):
         bench.policy_spec("classical")
 

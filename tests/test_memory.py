@@ -511,7 +511,8 @@ def test_detections_with_non_finite_floor_points_are_left_out() -> None:
     people = [_seen([2.0, 0.5], "front", 0.9), _seen([2.0, -0.5], "front", 0.8)]
     for _ in range(4):
         out = memory.update(people, None, np.zeros(3))
-    broken = [replace(people[0], floor_xy=np.array([np.nan, 2.0])), replace(people[1], floor_cov=np.full((2, 2), np.inf))]
+    broken = [replace(people[0], floor_xy=np.array([np.nan, 2.0])),
+              replace(people[1], floor_cov=np.full((2, 2), np.inf))]
     for _ in range(4):
         out = memory.update(people + broken, None, np.zeros(3))
     assert len(memory.tracks) == 2 and np.all(np.isfinite(out.target.position))

@@ -341,7 +341,8 @@ def test_fallback_uses_previous_plan_when_still_clear(mpc: MPCSafetyFilter) -> N
 
 def test_a_robot_velocity_of_the_wrong_shape_brakes_and_says_why(mpc: MPCSafetyFilter) -> None:
     mpc.reset()
-    plan = mpc.certify(rollout(np.tile([1.0, 0.0, 0.0], (5, 1))), RobotState(np.zeros(2)), Obstacles(None, np.zeros((0, 2))))
+    forward = rollout(np.tile([1.0, 0.0, 0.0], (5, 1)))
+    plan = mpc.certify(forward, RobotState(np.zeros(2)), Obstacles(None, np.zeros((0, 2))))
     assert not plan.success and plan.source == "brake" and np.all(np.isfinite(plan.velocities))
     assert "shape (3,)" in mpc.last_info["reason"]
 

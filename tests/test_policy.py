@@ -202,7 +202,8 @@ def test_a_proposer_that_returns_no_waypoints_stops_the_policy_saying_so(stt_epi
 
 
 def test_a_policy_is_built_from_a_dict_and_refuses_unknown_stage_slots():
-    assert isinstance(TrackingPolicy({**preset("classical").to_dict(), "proposer": "pursuit"}).proposer, PursuitProposer)
+    as_dict = {**preset("classical").to_dict(), "proposer": "pursuit"}
+    assert isinstance(TrackingPolicy(as_dict).proposer, PursuitProposer)
     with pytest.raises(ValueError, match="unknown slot.*propser"):
         TrackingPolicy("classical", stages={"propser": StandStill()})
     with pytest.raises(TypeError, match="config must be"):
