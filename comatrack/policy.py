@@ -123,7 +123,8 @@ class PolicyConfig:
                 continue
             slot, _, param = key.strip().partition(".")
             if slot not in dict(SLOTS):
-                raise ValueError(f"unknown stage slot {slot!r}; valid: {', '.join(name for name, _ in SLOTS)}")
+                raise ValueError(f"unknown stage slot {slot!r}; valid: {', '.join(name for name, _ in SLOTS)} "
+                                 "(and obstacle_points=N)")
             current = getattr(config, slot)
             if not param:
                 name = raw.strip()

@@ -13,6 +13,7 @@ lists the valid ones.
 
 from __future__ import annotations
 
+import math
 import numbers
 from dataclasses import fields, replace
 from typing import Any, Callable, TypeVar
@@ -93,7 +94,7 @@ def make_config(config_type: type[C], config: C | None, overrides: dict[str, Any
         if optional and value is None:
             continue
         if annotation.startswith("tuple["):
-            if not isinstance(value, (tuple, list, np.ndarray)) or np.ndim(value) == 0:
+            if not (isinstance(value, (tuple, list)) or (isinstance(value, np.ndarray) and value.ndim > 0)):
                 raise ValueError(f"{config_type.__name__}.{name} must be a list of values (e.g. [1, 2]), "
                                  f"got {value!r} ({type(value).__name__})")
             overrides[name] = tuple(value)  # a config file's or --set's list; the frozen config keeps a tuple
@@ -104,6 +105,8 @@ def make_config(config_type: type[C], config: C | None, overrides: dict[str, Any
         kind, accepts = expected
         if not accepts(value):
             raise ValueError(f"{config_type.__name__}.{name} must be {kind}, got {value!r} ({type(value).__name__})")
+        if isinstance(value, np.generic):  # a numpy scalar: the plain Python value the stages expect
+            overrides[name] = value.item()
     return replace(base, **overrides) if overrides else base  # type: ignore[type-var]
 
 
@@ -114,7 +117,9 @@ def is_integer(value: Any) -> bool:
 
 def is_finite_number(value: Any) -> bool:
     """Whether ``value`` is a finite real number, a numpy one too (not a bool)."""
-    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and bool(np.isfinite(value))
+    if not isinstance(value, numbers.Real) or isinstance(value, (bool, np.bool_)):
+        return False
+    return isinstance(value, numbers.Integral) or math.isfinite(float(value))
 
 
 _KINDS_OF_VALUE: dict[str, tuple[str, Callable[[Any], bool]]] = {

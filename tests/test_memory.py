@@ -543,8 +543,13 @@ def test_invalid_none_parameters_raise(field: str, value: object) -> None:
 
 
 def test_numpy_scalars_are_valid_parameters() -> None:
-    config = KalmanMemoryConfig(n_init=np.int64(2), max_age=np.int32(20), gate_chi2=np.float32(6.0))
-    assert KalmanMemory(config).config.n_init == 2
+    config = KalmanMemoryConfig(n_init=np.int64(2), window=np.int64(4), gate_chi2=np.float32(6.0))
+    assert type(config.window) is int and type(config.n_init) is int
+    memory = KalmanMemory(config)
+    for _ in range(6):
+        out = memory.update([_seen([2.0, 0.5], "front", 0.9)], None, np.zeros(3))
+    assert len(out.window) == 4
+    assert len(build("memory", "none", window=np.int64(3)).update([], None, np.zeros(3)).window) == 0
 
 
 def test_invalid_reset_and_odometry_raise() -> None:

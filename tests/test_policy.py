@@ -139,7 +139,7 @@ def test_a_taken_name_is_refused_unless_overwritten():
     class Again(StandStill):
         """The same stage defined again (a notebook cell run twice)."""
 
-    registry.register("proposer", "test-again")(StandStill)
+    registry.register("proposer", "test-again", overwrite=True)(StandStill)  # a rerun in this process too
     with pytest.raises(ValueError, match="already registered.*overwrite=True"):
         registry.register("proposer", "test-again")(Again)
     registry.register("proposer", "test-again", overwrite=True)(Again)
@@ -220,3 +220,11 @@ def test_a_list_of_values_needs_a_list_and_becomes_a_tuple():
     with pytest.raises(ValueError, match="PursuitConfig.sight_radii must be a list of values"):
         load_policy("oracle", ["proposer.sight_radii=5"])
     assert load_policy("oracle", ["proposer.sight_radii=[2, 3]"]).proposer.config.sight_radii == (2, 3)
+    palette = registry.build("grounder", "keyword", palette=[["red", [255, 0, 0]], ["blue", [0, 0, 255]]])
+    assert [name for name, _ in palette.config.palette] == ["red", "blue"]  # a list of pairs, ragged for numpy
+
+
+def test_numpy_scalars_reach_the_stages_as_python_numbers():
+    flow = registry.build("proposer", "flow", n_steps=np.int64(4), temperature=np.float32(0.0))
+    assert type(flow.config.n_steps) is int and type(flow.config.temperature) is float
+    assert flow.propose(ProposerInput((), None, np.full(8, 5.0), np.linspace(-3, 3, 8), 10.0)).shape == (N_WAYPOINTS, 3)

@@ -34,10 +34,12 @@ def _unit(cfg: object, *names: str, open_low: bool = False) -> None:
 
 
 def _integers(cfg: object, *names: str, minimum: int = 1) -> None:
+    """Require integers >= ``minimum``; a numpy integer is stored as a Python one (counts and sizes)."""
     for name in names:
         value = getattr(cfg, name)
         if not is_integer(value) or value < minimum:
             raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+        object.__setattr__(cfg, name, int(value))
 
 
 @dataclass(frozen=True)

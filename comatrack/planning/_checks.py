@@ -5,7 +5,12 @@ from __future__ import annotations
 from typing import Sequence
 
 from comatrack.registry import is_finite_number as _real
-from comatrack.registry import is_integer as _integer
+
+
+def _integer(value: object) -> bool:
+    """A Python ``int`` (not a bool): the stages use these as counts and sizes, where a numpy integer can
+    fail (``registry.make_config`` turns numpy scalars into Python ones before they get here)."""
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def positive(name: str, value: float) -> None:

@@ -14,7 +14,7 @@ from comatrack.geometry import norm2, wrap_angle
 from comatrack.planning import _checks
 from comatrack.planning.kinematics import hold_waypoints
 from comatrack.planning.sight import segments_blocked, wall_segments
-from comatrack.registry import make_config, register
+from comatrack.registry import is_finite_number, make_config, register
 
 
 @dataclass(frozen=True)
@@ -74,11 +74,10 @@ class PursuitConfig:
         _checks.non_negative("follow_distance", self.follow_distance)
         if self.opponent_follow_distance is not None:
             _checks.non_negative("opponent_follow_distance", self.opponent_follow_distance)
-        if not isinstance(self.opponent_watch, int) or self.opponent_watch < 0:
-            raise ValueError(f"opponent_watch must be an int >= 0, got {self.opponent_watch!r}")
+        _checks.non_negative_int("opponent_watch", self.opponent_watch)
         _checks.positive_int("sight_bearings", self.sight_bearings)
-        if not self.sight_radii or not all(isinstance(r, (int, float)) and r > 0 for r in self.sight_radii):
-            raise ValueError(f"sight_radii must be distances > 0, got {self.sight_radii!r}")
+        if not self.sight_radii or not all(is_finite_number(r) and r > 0 for r in self.sight_radii):
+            raise ValueError(f"sight_radii must be finite distances > 0, got {self.sight_radii!r}")
         for name in ("path_clearance", "sight_clearance", "target_radius", "wall_gap"):
             _checks.non_negative(name, getattr(self, name))
         _checks.positive("max_speed", self.max_speed)

@@ -45,8 +45,9 @@ class PolicySpec:
 def _without_stages(name: str, overrides: tuple[str, ...]) -> None:
     """Refuse ``--set`` items for a policy that has no stages to set (they would be ignored)."""
     if overrides:
-        raise ValueError(f"policy {name!r} has no stages, so --set {' '.join(overrides)} cannot apply; "
-                         "--set takes a pipeline policy (a preset such as learned, or a config file)")
+        raise ValueError(f"policy {name!r} has no stages, so the items {' '.join(overrides)} (--set, or "
+                         "--opponent-set for a named opponent) cannot apply; they take a pipeline policy (a "
+                         "preset such as learned, or a config file)")
 
 
 def _expert(name: str, view_goals: bool) -> PolicySpec:
@@ -466,7 +467,8 @@ def run_split(config: BenchConfig) -> str:
     (their splits joined by ``+`` if they mix)."""
     if config.episodes_file is None:
         return config.split
-    return "+".join(sorted({episode.split for episode in load_episodes(config.episodes_file)}))
+    episodes = load_episodes(config.episodes_file)[: config.episodes]  # the ones the run plays
+    return "+".join(sorted({episode.split for episode in episodes}))
 
 
 def write_summary(config: BenchConfig, records: list[dict[str, Any]], out: Path) -> dict[str, Any]:
