@@ -34,8 +34,10 @@ def wall_segments(ranges: np.ndarray, angles: np.ndarray, max_range: float, max_
         ends = np.asarray(ignore, float)
         if ends.shape not in ((2,), (2, 2)):
             raise ValueError(f"ignore must be a point (2,) or a segment (2, 2), got shape {ends.shape}")
-        ends = ends.reshape(-1, 2)
-        hit &= point_segment_distance(points, ends[:1], ends[-1:])[0] > ignore_radius
+        if ends.ndim == 1:  # a point (per step in pursuit's sight check: the plain distance, no projection)
+            hit &= np.hypot(*(points - ends.reshape(1, 2)).T) > ignore_radius
+        else:
+            hit &= point_segment_distance(points, ends[:1], ends[1:])[0] > ignore_radius
     order = np.argsort(a, kind="stable")
     points, hit = points[order], hit[order]
     nxt = np.roll(np.arange(len(points)), -1)
