@@ -87,10 +87,12 @@ def box_identity(segmentation, det, min_share: float = 0.2):
 
 
 def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_steps: int | None = None,
-               embedder_name: str = "hsv", grounder_name: str = "keyword", drive: str | None = None):
+               embedder_name: str = "hsv", grounder_name: str = "keyword", drive: str | None = None,
+               detector_params: dict | None = None):
     """Simulator episodes recorded as memory-evaluation episodes (imports sim lazily): driven by the
     privileged expert, or with ``drive`` (a policy name or config path) by that policy, recording the
-    detections and scores its own stages gave its memory (then ``detector_name`` and the others are unused)."""
+    detections and scores its own stages gave its memory (then ``detector_name`` and the others are unused);
+    ``detector_params``: parameters of the expert-driven recording's detector."""
     import comatrack.perception  # noqa: F401  (registers the perception stages)
     from comatrack.contract import Observation
     from comatrack.geometry import world_to_body
@@ -100,7 +102,8 @@ def record_sim(suite: str, split: str, detector_name: str, episodes: int, max_st
     env = TrackEnv(suite=suite, split=split, observe_segmentation=True, episode_count=episodes, max_steps=max_steps)
     if drive is None:
         driver = env.expert()
-        detector, embedder = build("detector", detector_name), build("embedder", embedder_name)
+        detector = build("detector", detector_name, **(detector_params or {}))
+        embedder = build("embedder", embedder_name)
         grounder = build("grounder", grounder_name)
     else:
         from comatrack.policy import load_policy
@@ -167,7 +170,8 @@ def sim_identity(args: argparse.Namespace) -> None:
         print(f"loaded {len(episodes)} recorded episodes from {args.cache}")
     else:
         episodes = record_sim(args.sim, args.split, args.detector, args.episodes, args.max_steps,
-                              args.embedder, args.grounder, args.drive)
+                              args.embedder, args.grounder, args.drive,
+                              parse_overrides(args.detector_set, "--detector-set"))
         if args.cache:
             save_episodes(args.cache, episodes)
             print(f"saved the recorded episodes to {args.cache}")
@@ -211,32 +215,32 @@ def bootstrap_interval(values: np.ndarray, resamples: int = 2000, seed: int = 0)
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
-def parse_overrides(text: str) -> dict:
+def parse_overrides(text: str, flag: str = "--against") -> dict:
     """``"a=1,b=true,c=[1,2]"`` as ``{"a": 1, "b": True, "c": [1, 2]}`` (values read as ``--set`` values are:
     JSON, else text; commas inside brackets or braces belong to the value)."""
     from comatrack.policy import parse_value
 
     out = {}
-    for item in filter(str.strip, top_level_items(text)):
+    for item in filter(str.strip, top_level_items(text, flag)):
         key, sep, value = item.partition("=")
         if not sep or not key.strip():
-            raise SystemExit(f"--against wants key=value items, got {item!r}")
+            raise SystemExit(f"{flag} wants key=value items, got {item!r}")
         out[key.strip()] = parse_value(value)
     return out
 
 
-def top_level_items(text: str) -> list[str]:
+def top_level_items(text: str, flag: str = "--against") -> list[str]:
     """``text`` split at the commas outside ``[...]`` and ``{...}``; raises ``SystemExit`` if they do not pair."""
     items, depth, start = [], 0, 0
     for i, char in enumerate(text):
         depth += (char in "[{") - (char in "]}")
         if depth < 0:
-            raise SystemExit(f"--against has an unmatched {char!r} in {text!r}")
+            raise SystemExit(f"{flag} has an unmatched {char!r} in {text!r}")
         if char == "," and depth == 0:
             items.append(text[start:i])
             start = i + 1
     if depth:
-        raise SystemExit(f"--against has an unclosed bracket in {text!r}")
+        raise SystemExit(f"{flag} has an unclosed bracket in {text!r}")
     return items + [text[start:]]
 
 
@@ -262,6 +266,8 @@ def main() -> None:
     parser.add_argument("--sim", default=None, help="suite to measure identity metrics on (at, dt, ...)")
     parser.add_argument("--split", default="val", help="split of --sim episodes")
     parser.add_argument("--detector", default="oracle", help="registered detector for --sim")
+    parser.add_argument("--detector-set", default="", help="parameters of the --sim recording's detector "
+                        "(key=value,..., e.g. lidar_bodies=true)")
     parser.add_argument("--embedder", default="hsv", help="registered embedder for --sim (the learned pipeline's: cnn)")
     parser.add_argument("--grounder", default="keyword", help="registered grounder for --sim (the learned pipeline's: "
                         "text)")

@@ -40,6 +40,9 @@ def test_overrides_are_read_as_json_and_bad_items_stop_the_run() -> None:
         memory_benchmark.parse_overrides("gates=[1,2")
     with pytest.raises(SystemExit, match="unmatched"):
         memory_benchmark.parse_overrides("gates=1],hold=2")
+    assert memory_benchmark.parse_overrides("", "--detector-set") == {}
+    with pytest.raises(SystemExit, match="--detector-set wants key=value"):  # the error names the flag given
+        memory_benchmark.parse_overrides("lidar", "--detector-set")
 
 
 @pytest.mark.slow
