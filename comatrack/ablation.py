@@ -78,9 +78,11 @@ def one_at_a_time(values: Mapping[str, Sequence[str]]) -> list[Cell]:
 
 def run_ablation(suite: str, values: Mapping[str, Sequence[str]], out: str | Path, split: str = "test",
                  episodes: int | None = 20, workers: int = 1, seed: int = 0, design: str = "grid",
-                 progress: bool = True) -> list[tuple[Cell, dict[str, Any]]]:
+                 progress: bool = True, plugins: Sequence[str] = ("comatrack.pipelines",)
+                 ) -> list[tuple[Cell, dict[str, Any]]]:
     """Bench every cell (``design``: ``grid`` or ``one-at-a-time``); returns (cell, summary) pairs and writes
-    ``out/ablation.md``."""
+    ``out/ablation.md``. ``plugins``: modules each cell's bench imports (the pipelines, and any that register
+    stages named in ``values``)."""
     import comatrack.pipelines  # noqa: F401  (registers the presets with the bench)
     from comatrack.sim.bench import BenchConfig, run_bench
 
@@ -92,7 +94,7 @@ def run_ablation(suite: str, values: Mapping[str, Sequence[str]], out: str | Pat
     for cell in cells:
         config = BenchConfig(suite=suite, split=split, policy=cell.perception, episodes=episodes, workers=workers,
                              out=str(out / cell.slug), seed=seed, overrides=cell.overrides,
-                             plugins=("comatrack.pipelines",))
+                             plugins=tuple(plugins))
         results.append((cell, run_bench(config, progress=progress)))
         (out / "ablation.md").write_text(ablation_table(results))
     return results

@@ -12,10 +12,19 @@ import sys
 from pathlib import Path
 
 from comatrack.dispatch import PROFILES, dispatch_environment, dispatch_problems
+from comatrack.registry import PluginNotFoundError
 
 SUITE_HELP = "stt, dt, at, duel-static, duel-random or duel-competitive"
 PLUGINS = ("comatrack.pipelines",)
 """Modules that register the pipeline policies (classical, learned, oracle, config files) with the bench."""
+
+
+def _plugins(args: argparse.Namespace) -> tuple[str, ...]:
+    """The pipeline plugin and the ``--plugin`` modules; the current directory is searched for them first, as
+    ``python -m`` would (a spawned bench worker inherits this search path)."""
+    if args.plugin and os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.insert(0, os.getcwd())
+    return PLUGINS + tuple(m for m in args.plugin if m not in PLUGINS)
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -24,7 +33,7 @@ def _bench(args: argparse.Namespace) -> int:
     config = BenchConfig(suite=args.suite, split=args.split, policy=args.policy, opponent_policy=args.opponent_policy,
                          episodes=args.episodes, workers=args.workers, out=args.out, episodes_file=args.episodes_file,
                          seed=args.seed, overrides=tuple(args.set), opponent_overrides=tuple(args.opponent_set),
-                         plugins=PLUGINS)
+                         plugins=_plugins(args))
     summary = run_bench(config, progress=not args.quiet)
     print(summary_table([summary]), end="")
     print(f"SR {summary['SR']:.1f}  TR {summary['TR']:.1f}  CR {summary['CR']:.1f}  (written to {args.out})")
@@ -37,7 +46,8 @@ def _ablate(args: argparse.Namespace) -> int:
     values = {axis: [v.strip() for v in getattr(args, axis).split(",") if v.strip()]
               for axis in AXES if getattr(args, axis)}
     results = run_ablation(args.suite, values, args.out, split=args.split, episodes=args.episodes,
-                           workers=args.workers, seed=args.seed, design=args.design, progress=not args.quiet)
+                           workers=args.workers, seed=args.seed, design=args.design, progress=not args.quiet,
+                           plugins=_plugins(args))
     print((Path(args.out) / "ablation.md").read_text() if results else "empty grid", end="")
     return 0
 
@@ -58,7 +68,7 @@ def _video(args: argparse.Namespace) -> int:
     from comatrack.sim.bench import BenchConfig, load_plugins, make_env, policy_spec
 
     config = BenchConfig(suite=args.suite, split=args.split, policy=args.policy, episodes_file=args.episodes_file,
-                         plugins=PLUGINS)
+                         plugins=_plugins(args))
     load_plugins(config)
     env = make_env(config)
     env.max_steps_override = args.max_steps
@@ -104,6 +114,12 @@ def _compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _plugin_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--plugin", action="append", default=[], metavar="MODULE",
+                        help="import this module first, e.g. one that registers your own stages or policies "
+                             "(repeatable; found in the current directory or on PYTHONPATH)")
+
+
 def _episode_source(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--suite", required=True, help=SUITE_HELP)
     parser.add_argument("--split", default="test", choices=["train", "val", "test"])
@@ -133,6 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--out", default="runs/bench")
     bench.add_argument("--seed", type=int, default=0, help="bootstrap seed of the confidence intervals")
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
+    _plugin_option(bench)
     bench.set_defaults(run=_bench)
 
     ablate = sub.add_parser("ablate", help="a grid over stages on one suite, as a Markdown table with 95%% CIs")
@@ -149,6 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     ablate.add_argument("--out", default="runs/ablate")
     ablate.add_argument("--seed", type=int, default=0, help="bootstrap seed of the confidence intervals")
     ablate.add_argument("--quiet", action="store_true")
+    _plugin_option(ablate)
     ablate.set_defaults(run=_ablate)
 
     episodes = sub.add_parser("episodes", help="episode files")
@@ -168,6 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     video.add_argument("--policy", default="expert")
     video.add_argument("--out", default="episode.mp4")
     video.add_argument("--max-steps", type=int, default=None, help="stop the episode after this many steps")
+    _plugin_option(video)
     video.set_defaults(run=_video)
     for name, text in (
             ("eval-perception", "precision/recall, floor error, re-ID and grounding of the perception families"),
@@ -232,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except (KeyError, ValueError, FileNotFoundError) as error:
+    except (KeyError, ValueError, FileNotFoundError, PluginNotFoundError) as error:
         message = error.args[0] if isinstance(error, KeyError) and error.args else error
         print(f"comatrack: error: {message}", file=sys.stderr)
         return 2

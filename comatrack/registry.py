@@ -28,6 +28,11 @@ T = TypeVar("T")
 C = TypeVar("C")
 
 
+class PluginNotFoundError(ModuleNotFoundError):
+    """A plugin module (one imported for the stages or policies it registers, e.g. ``comatrack bench
+    --plugin``) that cannot be found."""
+
+
 def _check_kind(kind: str) -> dict[str, Callable[..., Any]]:
     if kind not in _REGISTRY:
         raise KeyError(f"unknown stage kind {kind!r}; valid kinds: {', '.join(KINDS)}")

@@ -415,3 +415,35 @@ def test_evaluate_pools_the_episodes_of_several_envs(episodes_file):
             env.close()
     assert one["episodes"] == 2 and both["episodes"] == 4
     assert both["SR"] == one["SR"] and both["TR"] == pytest.approx(one["TR"])  # the same episodes twice
+
+
+PLUGIN = '''
+import numpy as np
+from comatrack.registry import register
+
+
+@register("proposer", "plugin-hold-still")
+class HoldStill:
+    def propose(self, inputs):
+        return np.zeros((5, 3))
+'''
+
+
+def test_a_plugin_module_registers_a_stage_the_bench_then_runs(tmp_path, episodes_file, monkeypatch):
+    (tmp_path / "my_stages.py").write_text(PLUGIN)
+    monkeypatch.chdir(tmp_path)  # found in the current directory, as `python -m` would find it
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
+    monkeypatch.delitem(sys.modules, "my_stages", raising=False)
+    out = tmp_path / "run"
+    assert main(["bench", "--suite", "stt", "--split", "val", "--episodes-file", str(episodes_file), "--episodes", "1",
+                 "--policy", "oracle", "--set", "proposer=plugin-hold-still", "--plugin", "my_stages",
+                 "--out", str(out), "--quiet"]) == 0
+    record = json.loads((out / "episodes.jsonl").read_text().splitlines()[0])
+    # a robot that never moves loses the walking target: the plugin's proposer drove it
+    assert record["policy"] == "oracle --set proposer=plugin-hold-still" and record["end_reason"] == "lost"
+
+
+def test_a_missing_plugin_module_is_named(tmp_path, capsys):
+    code = main(["bench", "--suite", "stt", "--plugin", "no_such_plugin_module", "--out", str(tmp_path), "--quiet"])
+    assert code == 2
+    assert "plugin module 'no_such_plugin_module' not found" in capsys.readouterr().err

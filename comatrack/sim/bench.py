@@ -22,6 +22,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 import numpy as np
 
 from comatrack.dispatch import cpu_dispatch
+from comatrack.registry import PluginNotFoundError
 from comatrack.sim.baselines import GTServo
 from comatrack.sim.env import TrackEnv
 from comatrack.sim.episodes import load_episodes
@@ -152,10 +153,19 @@ def opponent_label(config: BenchConfig) -> str | None:
 
 
 def load_plugins(config: BenchConfig) -> None:
+    """Import ``config.plugins`` (modules that register policies or stages); a missing one raises
+    :class:`PluginNotFoundError` naming it."""
     import importlib
 
     for module in config.plugins:
-        importlib.import_module(module)
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as error:
+            if error.name is None or not module.startswith(error.name):
+                raise  # the plugin itself imports something that is missing: that error says what
+            raise PluginNotFoundError(f"plugin module {module!r} not found (give an importable module name: a "
+                                      f"file {module.replace('.', '/')}.py in the current directory or on "
+                                      "PYTHONPATH)", name=module) from None
 
 
 def run_label(config: BenchConfig) -> str:
