@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import math
 import numbers
-from dataclasses import fields, replace
+from collections.abc import Mapping
+from dataclasses import fields, is_dataclass, replace
 from typing import Any, Callable, TypeVar
 
 import numpy as np
@@ -80,11 +81,14 @@ def make_config(config_type: type[C], config: C | None, overrides: dict[str, Any
     keyword parameters. Unknown names raise ``ValueError`` listing the valid ones, and so does a value of
     the wrong kind for a ``bool``, ``int``, ``float`` or ``str`` field (e.g. the text ``"False"`` for a
     switch, which would count as on) or a non-sequence for a ``tuple`` field (a list is taken as the
-    tuple); value checks run in the config's ``__post_init__``.
+    tuple); value checks run in the config's ``__post_init__``. A field holding a nested config takes a
+    dict of its parameters (``sight={"follow_distance": 2.0}``) or dotted names
+    (``sight.follow_distance=2.0``), applied to the nested config it holds.
     """
     base = config if config is not None else config_type()
     if not isinstance(base, config_type):
         raise ValueError(f"config must be a {config_type.__name__}, got {type(base).__name__}")
+    overrides = _nest_dotted(base, overrides)
     valid = {f.name for f in fields(config_type)}  # type: ignore[arg-type]
     unknown = sorted(set(overrides) - valid)
     if unknown:
@@ -94,6 +98,17 @@ def make_config(config_type: type[C], config: C | None, overrides: dict[str, Any
                    for f in fields(config_type)}  # type: ignore[arg-type]
     overrides = dict(overrides)
     for name, value in overrides.items():
+        current = getattr(base, name)
+        if is_dataclass(current) and not isinstance(current, type):  # a nested config: a dict of its parameters
+            if not isinstance(value, (Mapping, type(current))):
+                raise ValueError(f"{config_type.__name__}.{name} must be a {type(current).__name__} or a dict of its "
+                                 f"parameters, got {value!r} ({type(value).__name__})")
+            if isinstance(value, Mapping):
+                try:
+                    overrides[name] = make_config(type(current), current, dict(value))
+                except ValueError as error:
+                    raise ValueError(f"{config_type.__name__}.{name}: {error}") from None
+            continue
         optional = annotations[name].endswith(" | None")
         annotation = annotations[name].removesuffix(" | None")
         if optional and value is None:
@@ -113,6 +128,26 @@ def make_config(config_type: type[C], config: C | None, overrides: dict[str, Any
         if isinstance(value, np.generic):  # a numpy scalar: the plain Python value the stages expect
             overrides[name] = value.item()
     return replace(base, **overrides) if overrides else base  # type: ignore[type-var]
+
+
+def _nest_dotted(base: Any, overrides: dict[str, Any]) -> dict[str, Any]:
+    """``{"sight.follow_distance": 2.0}`` as ``{"sight": {"follow_distance": 2.0}}`` where ``sight`` is a field
+    of ``base`` holding a nested config (merged into a dict given for it too); other keys as they are."""
+    out: dict[str, Any] = {}
+    dotted: dict[str, dict[str, Any]] = {}
+    for key, value in overrides.items():
+        head, dot, rest = key.partition(".")
+        nested = getattr(base, head, None) if dot else None
+        if is_dataclass(nested) and not isinstance(nested, type):
+            dotted.setdefault(head, {})[rest] = value
+        else:
+            out[key] = value
+    for head, values in dotted.items():
+        given = out.get(head, {})
+        if not isinstance(given, Mapping):
+            raise ValueError(f"{head} is given both as {given!r} and through {head}.<parameter> items")
+        out[head] = {**given, **values}
+    return out
 
 
 def is_integer(value: Any) -> bool:

@@ -224,6 +224,24 @@ def test_a_list_of_values_needs_a_list_and_becomes_a_tuple():
     assert [name for name, _ in palette.config.palette] == ["red", "blue"]  # a list of pairs, ragged for numpy
 
 
+def test_a_nested_config_takes_a_dict_or_dotted_names():
+    from comatrack.planning.flow_proposer import FlowProposerConfig
+
+    flow = load_policy("learned", ['proposer.sight={"follow_distance": 2.0}', "proposer.sight.body_sweep=true"])
+    sight = flow.proposer.config.sight
+    assert (sight.follow_distance, sight.body_sweep) == (2.0, True)
+    assert sight.target_radius == FlowProposerConfig().sight.target_radius  # the rest of the nested config stays
+    from_file = TrackingPolicy({**preset("learned").to_dict(),
+                                "proposer": {"name": "flow", "params": {"sight": {"sight_radii": [1.5, 2.5]}}}})
+    assert from_file.proposer.config.sight.sight_radii == (1.5, 2.5)
+    with pytest.raises(ValueError, match="FlowProposerConfig.sight: unknown PursuitConfig parameter.*nope"):
+        load_policy("learned", ["proposer.sight.nope=1"])
+    with pytest.raises(ValueError, match="FlowProposerConfig.sight: follow_distance must be"):
+        load_policy("learned", ["proposer.sight.follow_distance=-1"])
+    with pytest.raises(ValueError, match="sight must be a PursuitConfig or a dict"):
+        load_policy("learned", ["proposer.sight=3"])
+
+
 def test_numpy_scalars_reach_the_stages_as_python_numbers():
     flow = registry.build("proposer", "flow", n_steps=np.int64(4), temperature=np.float32(0.0))
     assert type(flow.config.n_steps) is int and type(flow.config.temperature) is float
