@@ -228,3 +228,17 @@ def test_a_sim_config_beside_sensor_arguments_is_refused(stt_episode):
     with pytest.raises(ValueError, match="sim_config holds observe_segmentation, image_size too"):
         TrackEnv(suite="stt", split="val", episodes=[stt_episode], sim_config=SimConfig(), observe_segmentation=True,
                  image_size=(64, 48))
+
+
+def test_a_robot_driven_into_is_in_contact_too():
+    """The tracker stands still and the opponent (0.5 m ahead, same heading) backs into it: robot-robot
+    contact is a collision for both, whichever of them moved."""
+    env = DuelEnv(suite="duel-static", sensors="none", metric_source="analytic")
+    env.reset(options={"episode_index": 0})
+    for _ in range(40):
+        _, _, terminated, _, infos = env.step({"tracker": np.zeros(3), "opponent": np.array([-1.0, 0.0, 0.0])})
+        if terminated["tracker"]:
+            break
+    assert infos["tracker"]["step_record"]["robot_contact"] and infos["opponent"]["step_record"]["robot_contact"]
+    assert infos["tracker"]["outcome"]["collision"] and infos["tracker"]["outcome"]["end_reason"] == "collision"
+    env.close()

@@ -141,6 +141,7 @@ class TrackingSim:
             self.contacts[name] = robot.step(action, CONTROL_DT, self.config.substeps,
                                              lambda xy, me=name: self._robot_contact(me, xy))
             self._advance_odometry(name, before, robot.pose)
+        self._share_robot_contacts()
         bodies = [(w.position, w.radius, w is self.target) for w in self.walkers]
         bodies += [(r.pose[:2], r.radius, False) for r in self.robots.values()]
         for i, walker in enumerate(self.walkers):
@@ -154,6 +155,17 @@ class TrackingSim:
             self.trails[name].append(robot.pose[:2].copy())
         self._last_front = {}
         self._sync_world()
+
+    def _share_robot_contacts(self) -> None:
+        """A robot that drove into another one touched it: the other robot's contacts get ``"robot"`` too (the
+        robots move one after the other, and each records only what its own move met)."""
+        for name, robot in self.robots.items():
+            if "robot" not in self.contacts.get(name, ()):
+                continue
+            others = [(math.hypot(*(other.pose[:2] - robot.pose[:2])), other_name)
+                      for other_name, other in self.robots.items() if other_name != name]
+            if others:
+                self.contacts.setdefault(min(others)[1], set()).add("robot")
 
     def _robot_contact(self, me: str, xy: np.ndarray) -> str | None:
         radius = self.robots[me].radius
