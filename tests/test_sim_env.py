@@ -242,3 +242,42 @@ def test_a_robot_driven_into_is_in_contact_too():
     assert infos["tracker"]["step_record"]["robot_contact"] and infos["opponent"]["step_record"]["robot_contact"]
     assert infos["tracker"]["outcome"]["collision"] and infos["tracker"]["outcome"]["end_reason"] == "collision"
     env.close()
+
+
+def test_the_opponent_ending_with_the_tracker_gets_the_reward_of_its_outcome():
+    from comatrack.sim.rewards import OPPONENT_REWARD
+
+    def last_step(cap):
+        env = DuelEnv(suite="duel-static", sensors="none", metric_source="analytic", max_steps=cap)
+        env.reset(options={"episode_index": 0})
+        for _ in range(3):
+            _, rewards, _, _, infos = env.step({"tracker": np.zeros(3), "opponent": np.zeros(3)})
+        env.close()
+        return rewards["opponent"], infos["opponent"].get("outcome")
+
+    (ended, outcome), (going_on, _) = last_step(3), last_step(4)
+    assert outcome is not None and outcome["end_reason"] is None or outcome["success"] in (True, False)
+    terminal = (OPPONENT_REWARD.success_reward * outcome["success"] - OPPONENT_REWARD.lost_penalty * outcome["lost"]
+                - OPPONENT_REWARD.collision_penalty * outcome["collision"])
+    assert terminal != 0.0 and ended - going_on == pytest.approx(terminal)
+
+
+def test_a_bad_start_or_step_cap_is_refused_and_a_failed_reset_leaves_nothing_to_step(stt_episode):
+    from dataclasses import replace
+
+    env = TrackEnv(episodes=[stt_episode], suite="stt", sensors="none", metric_source="analytic")
+    env.reset(options={"episode_index": 0})
+    with pytest.raises(ValueError, match="tracker starts at .* outside"):
+        env.reset(options={"episode": replace(stt_episode, tracker_start=(-40.0, -40.0, 0.0))})
+    with pytest.raises(RuntimeError, match="call reset"):
+        env.step(np.zeros(3))
+    with pytest.raises(TypeError, match="episode index must be an integer"):
+        env.reset(options={"episode_index": 0.5})
+    env.max_steps_override = 0
+    with pytest.raises(ValueError, match="max_steps must be an integer >= 1"):
+        env.reset(options={"episode_index": 0})
+    env.close()
+    with pytest.raises(ValueError, match="max_steps"):
+        TrackEnv(suite="stt", sensors="none", max_steps=-1)
+    with pytest.raises(ValueError, match="max_steps"):
+        DuelEnv(suite="duel-static", sensors="none", max_steps=0)

@@ -59,6 +59,11 @@ def _write(tmp_path, data):
     (lambda e: e.update(tracker_start=[1, 2]), "tracker_start"),
     (lambda e: e["distractors"].append({"appearance": {}}), "distractors[0].appearance"),
     (lambda e: e.update(reference_length="long"), "reference_length"),
+    (lambda e: e.update(tracker_start=[float("nan"), 1.0, 0.0]), "tracker_start: expected a list of 3 finite"),
+    (lambda e: e["target"].update(route=[[float("inf"), 1.0]]), "target.route[0]: expected a list of 2 finite"),
+    (lambda e: e.update(seed="abc"), "].seed: expected int"),
+    (lambda e: e.update(seed=2.7), "].seed: expected int"),
+    (lambda e: e.update(extras=[1, 2]), "].extras: expected dict"),
 ])
 def test_malformed_episode_names_the_field(tmp_path, stt_episode, mutate, field):
     data = stt_episode.to_dict()

@@ -16,7 +16,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from comatrack.contract import SUITES
-from comatrack.sim.env import EpisodeSet, agent_info, observation_space, validate_action
+from comatrack.sim.env import EpisodeSet, agent_info, checked_max_steps, observation_space, step_cap, validate_action
 from comatrack.sim.episodes import Episode
 from comatrack.sim.metrics import OutcomeTracker
 from comatrack.sim.rewards import OPPONENT_REWARD, TRACKER_REWARD, RewardTracker
@@ -47,7 +47,7 @@ class DuelEnv(ParallelEnv):
         self.episodes = EpisodeSet(suite, split, episodes, episode_count, generator_seed,
                                    suites=[s for s in SUITES if s.startswith("duel")])  # any duel: here all are agents
         self.render_mode = render_mode
-        self.max_steps_override = max_steps
+        self.max_steps_override = checked_max_steps(max_steps)
         self.possible_agents = [TRACKER, OPPONENT]
         self.agents: list[str] = []
         self.sim = TrackingSim(self.config)
@@ -71,9 +71,11 @@ class DuelEnv(ParallelEnv):
         index = options.get("episode_index")
         if index is None:
             index = int(self._rng.integers(len(self.episodes)))
-        self.episode = self.episodes[int(index)]
-        self.sim.load(self.episode, int(self._rng.integers(2 ** 31)) if seed is not None else self.episode.seed)
-        cap = self.max_steps_override or self.episode.max_steps
+        episode = self.episodes[index]
+        cap = step_cap(self.max_steps_override, episode)
+        self.agents = []  # until the episode is loaded: a failed load leaves nothing to step
+        self.episode = episode
+        self.sim.load(episode, int(self._rng.integers(2 ** 31)) if seed is not None else episode.seed)
         self._trackers = {agent: OutcomeTracker(cap) for agent in self.possible_agents}
         self._rewards = {TRACKER: RewardTracker(TRACKER_REWARD), OPPONENT: RewardTracker(OPPONENT_REWARD)}
         self.agents = list(self.possible_agents)
@@ -90,17 +92,19 @@ class DuelEnv(ParallelEnv):
         self.sim.step({agent: validate_action(actions[agent]) for agent in self.agents})
         gap = float(np.hypot(*(self.sim.robots[TRACKER].pose[:2] - self.sim.robots[OPPONENT].pose[:2])))
         rewards, terminations, truncations, infos = {}, {}, {}, {}
-        end_for_all = None
         # observe first: each front view rendered for the observation is the one the step record's metric reads
         observed = {agent: self.sim.observe(agent) for agent in self.agents}
         observations = {agent: obs for agent, (obs, _) in observed.items()}
         records = {agent: self.sim.step_record(agent) for agent in self.agents}
+        ends = {agent: self._trackers[agent].update(records[agent]) if self._trackers[agent].end_reason is None
+                else None for agent in self.agents}
+        end_for_all = ends.get(TRACKER)  # the tracker's ending ends the episode for both
         for agent in self.agents:
-            end = self._trackers[agent].update(records[agent]) if self._trackers[agent].end_reason is None else None
-            outcome = self._trackers[agent].outcome() if end is not None else None
+            # an agent whose episode ends with the tracker's gets the terminal reward of the outcome it is
+            # judged by (its ``infos`` "outcome"), not only one that ended of itself this step
+            ending = ends[agent] is not None or (end_for_all is not None and self._trackers[agent].end_reason is None)
+            outcome = self._trackers[agent].outcome() if ending else None
             rewards[agent] = self._rewards[agent].step(records[agent], outcome, gap)
-            if agent == TRACKER:
-                end_for_all = end
         for agent in self.agents:
             infos[agent] = agent_info(self.sim, agent, self.episode, observed[agent][1], records[agent])
             terminations[agent] = end_for_all in ("collision", "lost", "target_stopped")

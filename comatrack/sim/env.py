@@ -6,7 +6,8 @@ rad, ``lidar_max_range`` (1,), ``odometry`` (3,), ``intrinsics`` (4, 3, 3), ``ex
 ``observe_segmentation=True``. Action: Box [-1, 1]^3, body velocity ``(vx, vy, wz)`` normalised by
 ``MAX_SPEED``; an action outside the box is clipped, one with NaN raises ``ValueError``.
 ``info`` holds the privileged state (true poses, people, ``segmentation``: view -> (H, W) mask of the views
-rendered with one — the front view at least — and the metric step record) and,
+rendered with one — with cameras, the front view at least; none with ``sensors="lidar"`` or ``"none"`` —
+and the metric step record) and,
 on the last step, ``outcome`` and ``reference_length``.
 """
 
@@ -20,6 +21,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from comatrack.registry import is_integer
 from comatrack.sim.episodes import SPLITS, SUITES, Episode, load_episodes, packaged_episodes
 from comatrack.sim.expert import Expert, ExpertConfig
 from comatrack.sim.metrics import OutcomeTracker, StepRecord
@@ -124,6 +126,9 @@ class EpisodeSet:
         return self.count
 
     def __getitem__(self, index: int) -> Episode:
+        if not is_integer(index):
+            raise TypeError(f"episode index must be an integer, got {index!r} ({type(index).__name__})")
+        index = int(index)
         if not 0 <= index < self.count:
             raise IndexError(f"episode index {index} is outside [0, {self.count})")
         if self._fixed is not None:
@@ -133,6 +138,22 @@ class EpisodeSet:
 
             self._generated[index] = generate_episode(self.suite, self.split, index, self.seed)
         return self._generated[index]
+
+
+def step_cap(max_steps: Any, episode: Episode) -> int:
+    """The episode's step cap: ``max_steps`` (an env's override: an integer >= 1) or, if None, the episode's."""
+    if max_steps is None:
+        return episode.max_steps
+    return checked_max_steps(max_steps)
+
+
+def checked_max_steps(max_steps: Any) -> Any:
+    """``max_steps`` as an int if it is an integer >= 1, None as None; anything else raises ``ValueError``."""
+    if max_steps is None:
+        return None
+    if not is_integer(max_steps) or max_steps < 1:
+        raise ValueError(f"max_steps must be an integer >= 1 or None (the episode's cap), got {max_steps!r}")
+    return int(max_steps)
 
 
 class TrackEnv(gym.Env):
@@ -169,7 +190,7 @@ class TrackEnv(gym.Env):
         self.episodes = EpisodeSet(suite, split, episodes, episode_count, generator_seed)
         self.suite, self.split = suite, split
         self.render_mode = render_mode
-        self.max_steps_override = max_steps
+        self.max_steps_override = checked_max_steps(max_steps)
         self.opponent_policy_arg = opponent_policy
         self.sim = TrackingSim(self.config)
         self.observation_space = observation_space(self.config, self.config.observe_segmentation)
@@ -195,12 +216,14 @@ class TrackEnv(gym.Env):
             index = options.get("episode_index")
             if index is None:
                 index = int(self.np_random.integers(len(self.episodes)))
+            episode = self.episodes[index]
             self.episode_index = int(index)
-            episode = self.episodes[self.episode_index]
+        cap = step_cap(self.max_steps_override, episode)
+        self._done = True  # until the episode is loaded: a failed load leaves nothing to step
         self.episode = episode
         sim_seed = int(self.np_random.integers(2 ** 31)) if seed is not None else episode.seed
         self.sim.load(episode, sim_seed)
-        self._outcome = OutcomeTracker(self.max_steps_override or episode.max_steps)
+        self._outcome = OutcomeTracker(cap)
         self._rewards = RewardTracker(TRACKER_REWARD)
         self._opponent = self._make_opponent(episode, sim_seed)
         self._done = False

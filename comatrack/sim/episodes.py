@@ -9,6 +9,7 @@ the step cap.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -99,8 +100,8 @@ def _get(data: Any, key: str, kind: type | tuple[type, ...], where: str) -> Any:
 
 def _numbers(value: Any, length: int | None, where: str) -> tuple[float, ...]:
     if not isinstance(value, list) or (length is not None and len(value) != length) or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
-        raise EpisodeFormatError(f"{where}: expected a list of {length or 'some'} numbers, got {value!r}")
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value):
+        raise EpisodeFormatError(f"{where}: expected a list of {length or 'some'} finite numbers, got {value!r}")
     return tuple(float(v) for v in value)
 
 
@@ -154,6 +155,8 @@ def episode_from_dict(data: Any, where: str = "episode") -> Episode:
     if phrasing not in ("seen", "unseen"):
         raise EpisodeFormatError(f"{where}.instruction_phrasing: {phrasing!r} is not 'seen' or 'unseen'")
     distractors = _get(data, "distractors", list, where)
+    seed = _get(data, "seed", int, where) if "seed" in data else 0
+    extras = _get(data, "extras", dict, where) if "extras" in data else {}
     return Episode(
         episode_id=_get(data, "episode_id", str, where), suite=suite, split=split,
         scene_seed=int(_get(scene, "seed", int, f"{where}.scene")), scene_params=params,
@@ -161,8 +164,7 @@ def episode_from_dict(data: Any, where: str = "episode") -> Episode:
         distractors=tuple(_person(d, f"{where}.distractors[{i}]", target=False) for i, d in enumerate(distractors)),
         tracker_start=_numbers(_get(data, "tracker_start", list, where), 3, f"{where}.tracker_start"),
         instruction=_get(data, "instruction", str, where), reference_length=reference, max_steps=max_steps,
-        opponent=opponent, instruction_phrasing=phrasing, seed=int(data.get("seed", 0)),
-        extras=dict(data.get("extras", {})))
+        opponent=opponent, instruction_phrasing=phrasing, seed=int(seed), extras=dict(extras))
 
 
 def load_episodes(path: str | Path) -> list[Episode]:

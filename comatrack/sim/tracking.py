@@ -110,6 +110,8 @@ class TrackingSim:
         self.robots = {TRACKER: RobotBase(TRACKER, np.array(episode.tracker_start, dtype=float))}
         if episode.opponent is not None:
             self.robots[OPPONENT] = RobotBase(OPPONENT, np.array(episode.opponent.start, dtype=float))
+        for name, robot in self.robots.items():
+            self._check_start(name, robot.pose[:2], robot.radius)
         for index, name in enumerate(self.robots):
             self.world.add_robot(name, ROBOT_COLOURS[name], index)
         self.step_count = 0
@@ -120,6 +122,16 @@ class TrackingSim:
         self.trails.update({name: [r.pose[:2].copy()] for name, r in self.robots.items()})
         self._last_front = {}
         self._sync_world()
+
+    def _check_start(self, name: str, xy: np.ndarray, radius: float) -> None:
+        """Raise ``ValueError`` naming the episode if a robot would start outside its scene or in a wall."""
+        width, height = self.scene.size
+        if not (radius <= xy[0] <= width - radius and radius <= xy[1] <= height - radius):
+            raise ValueError(f"episode {self.episode.episode_id}: the {name} starts at {xy.tolist()}, outside its "
+                             f"{width:.1f} x {height:.1f} m scene")
+        if self.scene.touching(xy, radius) is not None:
+            raise ValueError(f"episode {self.episode.episode_id}: the {name} starts at {xy.tolist()}, inside a wall "
+                             "or furniture")
 
     def _walker(self, name: str, spec: PersonSpec, loop: bool) -> Walker:
         walker = Walker(name, spec.appearance, np.array(spec.start[:2], dtype=float), float(spec.start[2]),
