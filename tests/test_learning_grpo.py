@@ -4,6 +4,7 @@ deterministic and resumable training runs, clear errors."""
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -151,9 +152,17 @@ def test_bad_arguments_and_foreign_states_give_clear_errors(tmp_path) -> None:
     from comatrack.sim.episodes import SPLITS, SUITES
 
     assert (grpo.SUITES, grpo.SPLITS) == (SUITES, SPLITS)  # checked here without importing sim
-    train(tiny(tmp_path, "run", iterations=1))
+    for name in ("lr", "kl", "noise_std"):
+        with pytest.raises(ValueError, match=f"{name}=inf must be a finite number"):
+            train(tiny(tmp_path, "bad", **{name: float("inf")}))
+    init = tmp_path / "init.pt"
+    init.write_bytes(Path(DEFAULT_CHECKPOINT).read_bytes())
+    train(tiny(tmp_path, "run", iterations=2, stop_after=1, init=str(init)))
     with pytest.raises(ValueError, match="other arguments"):
-        train(tiny(tmp_path, "run", iterations=1, noise_std=0.2, resume=True))
+        train(tiny(tmp_path, "run", iterations=2, noise_std=0.2, resume=True, init=str(init)))
+    init.write_bytes((tmp_path / "run.pt").read_bytes())  # the KL reference file rewritten since
+    with pytest.raises(ValueError, match="other arguments: init_sha256"):
+        train(tiny(tmp_path, "run", iterations=2, resume=True, init=str(init)))
     state_path(tmp_path / "run.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="corrupt or truncated"):
         load_state(state_path(tmp_path / "run.pt"))

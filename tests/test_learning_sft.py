@@ -58,6 +58,7 @@ def test_collect_is_deterministic_and_dagger_drives(dataset, tmp_path):
     dagger = collect(CollectArgs(out=str(tmp_path / "dagger"), suite="stt", split="train", episodes=1, max_steps=6,
                                  dagger_policy="classical", beta=1.0, quiet=True))
     assert dagger["policy_steps"] == 6 and dagger["dagger_policy"] == "classical"
+    assert dagger["perception"] == "classical"  # the conditions came through the DAgger policy's own stages
     with np.load(tmp_path / "dagger" / "shard_00000.npz", allow_pickle=False) as data:
         assert data["policy_drove"].all()
 
@@ -114,6 +115,58 @@ def test_load_dataset_rejects_a_shard_that_disagrees_with_the_manifest(dataset, 
         load_dataset(bad)
 
 
+def test_a_collection_cut_short_in_an_old_folder_leaves_nothing_that_loads(dataset, tmp_path, monkeypatch):
+    import comatrack.learning.collect as collect_module
+
+    out, manifest = dataset
+    folder = tmp_path / "reused"
+    folder.mkdir()
+    for path in out.iterdir():
+        (folder / path.name).write_bytes(path.read_bytes())
+    (folder / "shard_00009.npz").write_bytes((out / "shard_00000.npz").read_bytes())  # an older, longer run's
+    calls = []
+    real = collect_module.encode_condition
+
+    def interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 4:
+            raise KeyboardInterrupt  # after a shard of the new run is on disk
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(collect_module, "encode_condition", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        collect(CollectArgs(out=str(folder), suite="stt", split="train", episodes=1, max_steps=12, shard_size=2,
+                            seed=5, quiet=True))
+    assert (folder / "shard_00000.npz").exists() and not (folder / "shard_00009.npz").exists()
+    with pytest.raises(FileNotFoundError, match="manifest.json does not exist"):
+        load_dataset(folder)  # not the old manifest over the new run's shards
+
+
+def test_bad_collect_arguments_and_damaged_folders_are_named(dataset, tmp_path):
+    out, manifest = dataset
+    with pytest.raises(ValueError, match="names no suite"):
+        collect(CollectArgs(out=str(tmp_path / "none"), suite=" , ", episodes=1, quiet=True))
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ValueError, match="is a file"):
+        collect(CollectArgs(out=str(tmp_path / "file"), suite="stt", episodes=1, quiet=True))
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    (damaged / "manifest.json").write_text(json.dumps(manifest))
+    for shard in manifest["shards"]:
+        (damaged / shard["name"]).write_bytes(b"PK\x03\x04 not a zip")
+    with pytest.raises(ValueError, match="cannot be read as a shard"):
+        load_dataset(damaged)
+    (damaged / "manifest.json").write_text(json.dumps({k: v for k, v in manifest.items() if k != "condition_dim"}))
+    with pytest.raises(ValueError, match="lacks condition_dim"):
+        load_dataset(damaged)
+
+
+def test_the_log_sits_beside_the_checkpoint_and_never_beside_another_runs():
+    assert log_path("runs/flow.pt") == Path("runs/flow.csv")
+    assert log_path("runs/sft.lr1e-3") != log_path("runs/sft.lr3e-4")
+    assert log_path("runs/sft.lr1e-3") == Path("runs/sft.lr1e-3.csv")
+
+
 def _args(data, out, **kw):
     return SFTArgs(data=[str(data)], out=str(out), epochs=3, batch=4, hidden=16, depth=2, threads=1, quiet=True,
                    **kw)
@@ -157,6 +210,11 @@ def test_corrupt_or_mismatched_checkpoints_give_clear_errors(dataset, tmp_path):
     with pytest.raises(ValueError, match="condition layout gives 124 features, model expects 100"):
         FlowProposer(FlowProposerConfig(checkpoint=str(tmp_path / "wrong.pt")))
     assert cli_main(["train", "sft", "--data", str(data), "--out", str(out), "--resume", "--quiet"]) == 2
+    (tmp_path / "garbage.pt").write_bytes(b"\x80\x02 not a checkpoint")
+    with pytest.raises(ValueError, match="garbage.pt is not a comatrack.flow_waypoints/1 checkpoint"):
+        load_checkpoint(tmp_path / "garbage.pt")
+    with pytest.raises(ValueError, match="is a folder"):
+        train(_args(data, tmp_path))
 
 
 def test_learned_preset_runs_with_the_shipped_checkpoint(stt_episode):

@@ -265,3 +265,25 @@ def test_bad_training_flags_stop_before_any_frame_is_rendered(flags, message, ca
 def test_a_training_run_writes_under_runs_unless_told_to_replace_the_shipped_checkpoint() -> None:
     assert Path(TrainArgs().out) == Path("runs/perception_cnn.pt")
     assert SHIPPED_CHECKPOINT.name == "perception_cnn.pt" and SHIPPED_CHECKPOINT.parent.name == "data"
+
+
+def test_training_arguments_that_would_fail_late_are_refused_first(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="--init .* does not exist"):
+        TrainArgs(out=str(tmp_path / "p.pt"), init=str(tmp_path / "missing.pt"))
+    with pytest.raises(ValueError, match="--embed-steps must be an integer >= 1"):
+        TrainArgs(out=str(tmp_path / "p.pt"), embed_steps=0)
+    # a kept detector must have the init's shape: a warm start would leave the other layers untrained
+    with pytest.raises(ValueError, match="--width 16 \\(the init's 24\\)"):
+        TrainArgs(out=str(tmp_path / "p.pt"), init=str(SHIPPED_CHECKPOINT), detector_epochs=0, width=16)
+    TrainArgs(out=str(tmp_path / "p.pt"), init=str(SHIPPED_CHECKPOINT), detector_epochs=0)  # the same shape: fine
+
+
+def test_a_frame_cache_is_written_whole_or_not_at_all_and_a_damaged_one_is_named(tmp_path: Path) -> None:
+    from comatrack.learning.perception_data import read_frame_cache, write_frame_cache
+
+    path = tmp_path / "frames.pkl"
+    write_frame_cache(path, {"every": 4}, [])
+    assert read_frame_cache(path, {"every": 4}) == [] and not list(tmp_path.glob("*.tmp"))
+    path.write_bytes(path.read_bytes()[:5])  # a write cut short (before the atomic write)
+    with pytest.raises(ValueError, match="frames.pkl cannot be read .*delete it"):
+        read_frame_cache(path, {"every": 4})

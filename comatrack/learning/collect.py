@@ -30,6 +30,7 @@ import argparse
 import json
 import os
 import sys
+import zipfile
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Sequence
@@ -160,6 +161,8 @@ def collect(args: CollectArgs) -> dict[str, Any]:
     from comatrack.sim.expert import ExpertConfig
 
     suites = [s.strip() for s in args.suite.split(",") if s.strip()]
+    if not suites:
+        raise ValueError(f"suite={args.suite!r} names no suite; valid suites: {', '.join(SUITES)}")
     for suite in suites:
         if suite not in SUITES:
             raise ValueError(f"unknown suite {suite!r}; valid suites: {', '.join(SUITES)}")
@@ -182,7 +185,14 @@ def collect(args: CollectArgs) -> dict[str, Any]:
 
     torch.set_num_threads(args.threads)
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out={str(out)!r} is a file, not a folder")
     out.mkdir(parents=True, exist_ok=True)
+    # an earlier collection's manifest and shards go before any new shard is written: a run cut short must
+    # leave a folder that does not load, never new shards under the old manifest
+    (out / MANIFEST).unlink(missing_ok=True)
+    for old in out.glob("shard_*.npz"):
+        old.unlink()
     condition = ConditionConfig()
     policy, recorder = _collection_policy(args)
     writer = _ShardWriter(out, args.shard_size)
@@ -241,7 +251,7 @@ def collect(args: CollectArgs) -> dict[str, Any]:
     writer.flush()
     manifest = {"format": FORMAT, "shards": writer.shards, "samples": sum(s["samples"] for s in writer.shards),
                 "suites": suites, "split": args.split, "episodes_per_suite": args.episodes, "seed": args.seed,
-                "perception": args.perception, "dagger_policy": args.dagger_policy or None,
+                "perception": _perception_source(args), "dagger_policy": args.dagger_policy or None,
                 "beta": args.beta if args.dagger_policy else 0.0, "max_steps": args.max_steps,
                 "expert": asdict(labels),
                 "condition": asdict(condition), "condition_dim": condition_dim(condition),
@@ -252,6 +262,11 @@ def collect(args: CollectArgs) -> dict[str, Any]:
     return manifest
 
 
+def _perception_source(args: CollectArgs) -> str:
+    """The policy whose perception and memory built the conditions: the DAgger policy's own where one drives."""
+    return args.dagger_policy or args.perception
+
+
 def _belief_error(inputs: ProposerInput, info: dict[str, Any]) -> float:
     """Distance (m) between the latest target belief and the true target (the env's privileged info)."""
     truth = world_to_body(np.asarray(info["target_pose"], dtype=float)[:2], info["robot_pose"])
@@ -260,18 +275,31 @@ def _belief_error(inputs: ProposerInput, info: dict[str, Any]) -> float:
 
 def load_dataset(folder: str | Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """``(conditions (N, D) float32, waypoints (N, H, 3) float32, manifest)`` of a collection folder;
-    shards load without pickle; a missing or inconsistent shard raises ``ValueError``."""
+    shards load without pickle; a missing manifest or shard raises ``FileNotFoundError``, a damaged or
+    inconsistent one ``ValueError``."""
     folder = Path(folder)
     path = folder / MANIFEST
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist: run comatrack collect --out {folder} first")
-    manifest = json.loads(path.read_text())
-    if manifest.get("format") != FORMAT:
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path} is not valid JSON ({error})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise ValueError(f"{path} is not a {FORMAT} manifest")
+    missing = [key for key in ("shards", "condition_dim", "horizon") if key not in manifest]
+    if missing:
+        raise ValueError(f"{path} lacks {', '.join(missing)}")
     conditions, waypoints = [], []
     for shard in manifest["shards"]:
-        with np.load(folder / shard["name"], allow_pickle=False) as data:
-            c, w = data["conditions"], data["waypoints"]
+        shard_path = folder / shard["name"]
+        if not shard_path.exists():
+            raise FileNotFoundError(f"{shard_path} is missing (the manifest lists it)")
+        try:
+            with np.load(shard_path, allow_pickle=False) as data:
+                c, w = data["conditions"], data["waypoints"]
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as error:
+            raise ValueError(f"{shard_path} cannot be read as a shard: {error}") from None
         if len(c) != shard["samples"] or len(w) != shard["samples"]:
             raise ValueError(f"{shard['name']} holds {len(c)} samples, the manifest says {shard['samples']}")
         if c.shape[1] != manifest["condition_dim"] or w.shape[1:] != (manifest["horizon"], 3):
@@ -329,7 +357,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         manifest = collect(CollectArgs(**vars(args)))
-    except (ValueError, KeyError, FileNotFoundError) as error:
+    except (ValueError, KeyError, OSError) as error:
         print(f"comatrack collect: error: {error}", file=sys.stderr)
         return 2
     print(f"wrote {manifest['samples']} samples in {len(manifest['shards'])} shard(s) to {args.out} "

@@ -50,6 +50,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass, fields
@@ -141,6 +142,9 @@ class GRPOArgs:
                 raise ValueError(f"{name}={getattr(self, name)} must be at least 1")
         if self.group < 2:
             raise ValueError(f"group={self.group} must be at least 2 (advantages are relative to the group)")
+        for name in ("segment_discount", "noise_std", "clip", "kl", "lr", "grad_clip"):
+            if not math.isfinite(float(getattr(self, name))):
+                raise ValueError(f"{name}={getattr(self, name)!r} must be a finite number")
         checks = {"segment_discount": 0.0 <= self.segment_discount <= 1.0, "max_steps": self.max_steps >= 0,
                   "noise_std": self.noise_std > 0, "clip": 0.0 < self.clip < 1.0, "kl": self.kl >= 0,
                   "lr": self.lr > 0, "grad_clip": self.grad_clip > 0, "stop_after": self.stop_after >= 0,
@@ -353,7 +357,8 @@ def train(args: GRPOArgs) -> dict[str, Any]:
     optimiser = torch.optim.Adam(model.net.parameters(), lr=args.lr)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    run_args = {key: getattr(args, key) for key in RESUME_KEYS}
+    # the KL reference is the init file's weights: a resumed run must start from the same file contents
+    run_args = {**{key: getattr(args, key) for key in RESUME_KEYS}, "init_sha256": runs.file_digest(args.init)}
     start, rows = 0, []
     if args.resume and state_path(out).exists():
         state = load_state(state_path(out))
@@ -497,7 +502,7 @@ def run(namespace: argparse.Namespace) -> int:
     values = {f.name: getattr(namespace, f.name) for f in fields(GRPOArgs)}
     try:
         result = train(GRPOArgs(**values))
-    except (ValueError, KeyError, FileNotFoundError) as error:
+    except (ValueError, KeyError, OSError) as error:
         message = error.args[0] if isinstance(error, KeyError) else error
         print(f"comatrack train grpo: error: {message}", file=sys.stderr)
         return 2

@@ -92,8 +92,7 @@ def iter_frames(suite: str = "dt", split: str = "train", episodes: range | list[
                         break
             except (IndexError, ValueError, RuntimeError):
                 iter_frames.skipped += 1  # type: ignore[attr-defined]
-                if not buffer:
-                    continue
+                continue  # skipped whole: none of the frames rendered before the failure is kept
             yield from buffer
     finally:
         env.close()
@@ -105,9 +104,15 @@ def collect(suite: str = "dt", split: str = "train", episodes: range | list[int]
 
 
 def write_frame_cache(path: str | Path, key: dict[str, int], frames: list[Frame]) -> None:
-    """Pickle ``frames`` to ``path`` with the ``key`` (rendering arguments) they were rendered with."""
-    with open(path, "wb") as handle:
-        pickle.dump({"key": key, "frames": frames}, handle)
+    """Pickle ``frames`` to ``path`` with the ``key`` (rendering arguments) they were rendered with, through a
+    temporary file moved over ``path`` (a write cut short leaves no truncated cache)."""
+    from comatrack.learning.runs import atomic_write
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as handle:
+            pickle.dump({"key": key, "frames": frames}, handle)
+
+    atomic_write(write, Path(path))
 
 
 def read_frame_cache(path: str | Path, key: dict[str, int] | None = None) -> list[Frame]:
@@ -115,8 +120,14 @@ def read_frame_cache(path: str | Path, key: dict[str, int] | None = None) -> lis
     arguments (or by a version that did not record them) raises ``ValueError`` naming the differences, as
     the arguments would otherwise be silently ignored; a plain pickled list of frames is read only without
     ``key``."""
-    with open(path, "rb") as handle:
-        cached = pickle.load(handle)
+    try:
+        with open(path, "rb") as handle:
+            cached = pickle.load(handle)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"frame cache {path} does not exist") from None
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError) as error:
+        raise ValueError(f"frame cache {path} cannot be read ({type(error).__name__}: {error}): delete it or pass "
+                         "another --cache path") from None
     keyed = isinstance(cached, dict) and "key" in cached
     if key is None:
         return cached["frames"] if keyed else cached

@@ -262,7 +262,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.frames:
         from comatrack.learning.perception_data import read_frame_cache
 
-        frames = read_frame_cache(args.frames)  # a train-perception cache, or a pickled list of frames
+        try:
+            frames = read_frame_cache(args.frames)  # a train-perception cache, or a pickled list of frames
+        except (ValueError, OSError) as error:
+            parser.error(str(error))
     else:
         from comatrack.learning.perception_data import collect
 

@@ -25,6 +25,7 @@ shared, oversubscribed machine ``--threads 1`` is several times faster than 2 (t
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
@@ -118,7 +119,7 @@ class TrainArgs:
     def __post_init__(self) -> None:
         """Check the arguments before any frame is rendered; ``ValueError`` names the flag."""
         counts = {"episodes": 0, "duel_episodes": 0, "at_episodes": 0, "every": 1, "steps": 1, "calib_episodes": 0,
-                  "detector_epochs": 0, "embed_steps": 0, "batch": 1, "dim": 1, "width": 1, "threads": 1,
+                  "detector_epochs": 0, "embed_steps": 1, "batch": 1, "dim": 1, "width": 1, "threads": 1,
                   "workers": 1}
         for name, least in counts.items():
             value = getattr(self, name)
@@ -145,6 +146,27 @@ class TrainArgs:
             raise ValueError("--freeze-backbone 1 needs --init (a checkpoint to start from)")
         if not self.out:
             raise ValueError("--out must name the checkpoint file to write")
+        if self.init:
+            self._check_init()
+
+    def _check_init(self) -> None:
+        """The ``init`` checkpoint exists, and where its detector is kept whole (``--detector-epochs 0``) or in
+        part (``--freeze-backbone 1``) it has this run's detector shape: a warm start copies only the tensors
+        whose shapes match, and the rest would be saved untrained."""
+        if not Path(self.init).is_file():
+            raise ValueError(f"--init {self.init!r} does not exist")
+        if self.detector_epochs and not self.freeze_backbone:
+            return
+        config = torch.load(self.init, map_location="cpu", weights_only=True).get("config", {})
+        given = {"width": self.width, "stride": self.stride, "coarsest": self.coarsest}
+        stored = {"width": int(config.get("width", 24)), "stride": int(config.get("stride", 4)),
+                  "coarsest": int(config.get("coarsest", 8))}  # before those options: the first checkpoints'
+        # a frozen backbone (stem, stride-8 path, lateral, neck) needs the init's width; the rest trains
+        kept = given if self.detector_epochs == 0 else ("width",)
+        differ = [f"--{name} {given[name]} (the init's {stored[name]})" for name in kept if given[name] != stored[name]]
+        if differ:
+            raise ValueError(f"--init {self.init!r} has another detector: {', '.join(differ)}; a kept or frozen "
+                             "detector must have the init's shape")
 
 
 # --- data ---------------------------------------------------------------------------------------------
@@ -444,7 +466,7 @@ def train_detector(net: DetectorNet, images: np.ndarray, targets: dict[str, np.n
         module.eval()  # fixed BatchNorm statistics too
     t0 = time.time()
     for step in range(steps):
-        idx = rng.choice(n, args.batch, replace=False)
+        idx = rng.choice(n, args.batch, replace=n < args.batch)  # fewer views than a batch: draw with replacement
         x = torch.from_numpy(images[idx]).permute(0, 3, 1, 2).float() / 255.0
         t = {k: torch.from_numpy(v[idx]) for k, v in targets.items()}
         gain = torch.from_numpy(rng.uniform(0.75, 1.25, (len(idx), 1, 1, 1)).astype(np.float32))
@@ -685,7 +707,11 @@ def main(argv: list[str] | None = None) -> int:
         args = TrainArgs(**vars(parser.parse_args(argv)))
     except ValueError as error:
         parser.error(str(error))
-    train(args)
+    try:
+        train(args)
+    except (ValueError, OSError) as error:
+        print(f"comatrack train-perception: error: {error}", file=sys.stderr)
+        return 2
     return 0
 
 

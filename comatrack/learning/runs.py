@@ -5,6 +5,7 @@ temporary file, then ``os.replace``), so an interrupted run never leaves a half-
 from __future__ import annotations
 
 import csv
+import hashlib
 import os
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -21,8 +22,18 @@ def state_path(out: str | Path) -> Path:
 
 
 def log_path(out: str | Path) -> Path:
-    """The CSV log next to the checkpoint ``out``."""
-    return Path(out).with_suffix(".csv")
+    """The CSV log next to the checkpoint ``out``: ``flow.pt`` -> ``flow.csv``; a name without the ``.pt``
+    suffix gets ``.csv`` appended (``sft.lr1e-3`` -> ``sft.lr1e-3.csv``, apart from ``sft.lr3e-4``'s)."""
+    out = Path(out)
+    return out.with_suffix(".csv") if out.suffix == ".pt" else Path(str(out) + ".csv")
+
+
+def file_digest(path: str | Path) -> str:
+    """SHA-256 (hex) of a file's bytes; raises ``FileNotFoundError`` naming it if it does not exist."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist (or is not a file)")
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def atomic_write(write: Callable[[Path], None], path: Path) -> None:

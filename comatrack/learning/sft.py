@@ -103,6 +103,8 @@ def train(args: SFTArgs) -> dict[str, Any]:
     for name in ("epochs", "batch", "hidden", "depth", "threads"):  # the rest FlowTrainConfig checks by name
         if getattr(args, name) < 1:
             raise ValueError(f"{name}={getattr(args, name)} must be at least 1")
+    if Path(args.out).is_dir():
+        raise ValueError(f"out={args.out!r} is a folder; give the checkpoint's file name (e.g. {args.out}/flow.pt)")
     hyper = FlowTrainConfig(steps=args.epochs, batch_size=args.batch, lr=args.lr,
                             weight_decay=args.weight_decay, sigma=args.sigma, grad_clip=args.grad_clip, seed=args.seed)
     torch.set_num_threads(args.threads)
@@ -236,7 +238,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     values = {f.name: getattr(namespace, f.name) for f in fields(SFTArgs)}
     try:
         result = train(SFTArgs(**values))
-    except (ValueError, FileNotFoundError) as error:
+    except (ValueError, OSError) as error:
         print(f"comatrack train sft: error: {error}", file=sys.stderr)
         return 2
     last = result["losses"][-1] if result["losses"] else float("nan")

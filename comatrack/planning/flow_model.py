@@ -187,7 +187,13 @@ def save_checkpoint(model: FlowWaypointModel, path: str | Path, condition: Condi
 
 def load_checkpoint(path: str | Path, map_location: str = "cpu") -> tuple[FlowWaypointModel, ConditionConfig | None]:
     """Load with ``weights_only=True``; returns the model (eval mode) and its condition layout."""
-    payload = torch.load(Path(path), map_location=map_location, weights_only=True)
+    try:
+        payload = torch.load(Path(path), map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as error:  # a truncated or foreign file: torch's own message suggests unsafe loading
+        raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint (cannot be read: "
+                         f"{type(error).__name__})") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint")
     model = FlowWaypointModel(FlowModelConfig(**payload["model"]))
