@@ -340,7 +340,7 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-_DOCS = {"out": "folder for the shards and the manifest", "suite": "suite(s), comma-separated",
+_DOCS = {"out": "folder for the shards and the manifest (an earlier collection there is replaced)", "suite": "suite(s), comma-separated",
          "split": "train, val or test", "episodes": "episodes per suite",
          "seed": "episode generator seed and DAgger coin seed",
          "perception": "preset/config whose perception and memory build the conditions",

@@ -161,7 +161,7 @@ def load_plugins(config: BenchConfig) -> None:
         try:
             importlib.import_module(module)
         except ModuleNotFoundError as error:
-            if error.name is None or not module.startswith(error.name):
+            if error.name is None or not (module == error.name or module.startswith(error.name + ".")):
                 raise  # the plugin itself imports something that is missing: that error says what
             raise PluginNotFoundError(f"plugin module {module!r} not found (give an importable module name: a "
                                       f"file {module.replace('.', '/')}.py in the current directory or on "

@@ -147,7 +147,7 @@ def step_cap(max_steps: Any, episode: Episode) -> int:
     return checked_max_steps(max_steps)
 
 
-def checked_max_steps(max_steps: Any) -> Any:
+def checked_max_steps(max_steps: Any) -> int | None:
     """``max_steps`` as an int if it is an integer >= 1, None as None; anything else raises ``ValueError``."""
     if max_steps is None:
         return None
