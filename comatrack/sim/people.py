@@ -63,7 +63,10 @@ class Walker:
 
     ``route`` (K, 2) waypoints (m); ``speed`` preferred walking speed (m/s). The target (``loop=False``)
     walks its route once, waits ``wait_steps`` control steps and then stops; distractors (``loop=True``)
-    walk their route back and forth for the whole episode.
+    walk their route back and forth for the whole episode. The step on which the target finds its route
+    done does not count towards ``wait_steps``: it stands still for ``wait_steps + 1`` steps before it is
+    stopped (DESIGN's "waits 5-15 steps" is 6-16 standing steps; the packaged episodes' reference lengths
+    were made so, and counting that step would change every episode).
     """
 
     name: str
