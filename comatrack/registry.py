@@ -132,21 +132,24 @@ def make_config(config_type: type[C], config: C | None, overrides: dict[str, Any
 
 def _nest_dotted(base: Any, overrides: dict[str, Any]) -> dict[str, Any]:
     """``{"sight.follow_distance": 2.0}`` as ``{"sight": {"follow_distance": 2.0}}`` where ``sight`` is a field
-    of ``base`` holding a nested config (merged into a dict given for it too); other keys as they are."""
+    of ``base`` holding a nested config; a dict given for it and dotted items merge in the order given (a
+    later value wins); other keys as they are."""
     out: dict[str, Any] = {}
-    dotted: dict[str, dict[str, Any]] = {}
     for key, value in overrides.items():
         head, dot, rest = key.partition(".")
-        nested = getattr(base, head, None) if dot else None
-        if is_dataclass(nested) and not isinstance(nested, type):
-            dotted.setdefault(head, {})[rest] = value
-        else:
+        nested = getattr(base, head, None)
+        if not (is_dataclass(nested) and not isinstance(nested, type)):
             out[key] = value
-    for head, values in dotted.items():
-        given = out.get(head, {})
-        if not isinstance(given, Mapping):
-            raise ValueError(f"{head} is given both as {given!r} and through {head}.<parameter> items")
-        out[head] = {**given, **values}
+            continue
+        given = out.get(head)
+        if dot:
+            if given is not None and not isinstance(given, Mapping):
+                raise ValueError(f"{head} is given both as {given!r} and through {key}")
+            out[head] = {**(given or {}), rest: value}
+        elif isinstance(value, Mapping) and isinstance(given, Mapping):
+            out[head] = {**given, **value}
+        else:
+            out[head] = value
     return out
 
 

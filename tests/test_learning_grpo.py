@@ -163,6 +163,10 @@ def test_bad_arguments_and_foreign_states_give_clear_errors(tmp_path) -> None:
     init.write_bytes((tmp_path / "run.pt").read_bytes())  # the KL reference file rewritten since
     with pytest.raises(ValueError, match="other arguments: init_sha256"):
         train(tiny(tmp_path, "run", iterations=2, resume=True, init=str(init)))
+    state = torch.load(state_path(tmp_path / "run.pt"), weights_only=True)  # as a state from before the hash
+    del state["args"]["init_sha256"]
+    torch.save(state, state_path(tmp_path / "run.pt"))
+    assert train(tiny(tmp_path, "run", iterations=2, resume=True, init=str(init)))["iteration"] == 2
     state_path(tmp_path / "run.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="corrupt or truncated"):
         load_state(state_path(tmp_path / "run.pt"))

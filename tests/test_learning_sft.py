@@ -159,6 +159,18 @@ def test_bad_collect_arguments_and_damaged_folders_are_named(dataset, tmp_path):
     (damaged / "manifest.json").write_text(json.dumps({k: v for k, v in manifest.items() if k != "condition_dim"}))
     with pytest.raises(ValueError, match="lacks condition_dim"):
         load_dataset(damaged)
+    for shards in (3, [{}], [{"name": "shard_00000.npz"}]):
+        (damaged / "manifest.json").write_text(json.dumps(dict(manifest, shards=shards)))
+        with pytest.raises(ValueError, match="shards must be a list of"):
+            load_dataset(damaged)
+    # a bad argument stops a collection before it touches an earlier one in the folder
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    for path in out.iterdir():
+        (kept / path.name).write_bytes(path.read_bytes())
+    with pytest.raises(KeyError, match="clasical"):
+        collect(CollectArgs(out=str(kept), suite="stt", episodes=1, perception="clasical", quiet=True))
+    assert load_dataset(kept)[2] == manifest
 
 
 def test_the_log_sits_beside_the_checkpoint_and_never_beside_another_runs():

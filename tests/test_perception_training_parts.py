@@ -276,6 +276,9 @@ def test_training_arguments_that_would_fail_late_are_refused_first(tmp_path: Pat
     with pytest.raises(ValueError, match="--width 16 \\(the init's 24\\)"):
         TrainArgs(out=str(tmp_path / "p.pt"), init=str(SHIPPED_CHECKPOINT), detector_epochs=0, width=16)
     TrainArgs(out=str(tmp_path / "p.pt"), init=str(SHIPPED_CHECKPOINT), detector_epochs=0)  # the same shape: fine
+    (tmp_path / "garbage.pt").write_bytes(b"\x80\x02 not a checkpoint")
+    with pytest.raises(ValueError, match="garbage.pt' cannot be read as a perception checkpoint"):
+        TrainArgs(out=str(tmp_path / "p.pt"), init=str(tmp_path / "garbage.pt"), detector_epochs=0)
 
 
 def test_a_frame_cache_is_written_whole_or_not_at_all_and_a_damaged_one_is_named(tmp_path: Path) -> None:

@@ -234,6 +234,8 @@ def test_a_nested_config_takes_a_dict_or_dotted_names():
     from_file = TrackingPolicy({**preset("learned").to_dict(),
                                 "proposer": {"name": "flow", "params": {"sight": {"sight_radii": [1.5, 2.5]}}}})
     assert from_file.proposer.config.sight.sight_radii == (1.5, 2.5)
+    later = load_policy("learned", ["proposer.sight.follow_distance=2.0", 'proposer.sight={"follow_distance": 3.0}'])
+    assert later.proposer.config.sight.follow_distance == 3.0  # items apply in the order given
     with pytest.raises(ValueError, match="FlowProposerConfig.sight: unknown PursuitConfig parameter.*nope"):
         load_policy("learned", ["proposer.sight.nope=1"])
     with pytest.raises(ValueError, match="FlowProposerConfig.sight: follow_distance must be"):

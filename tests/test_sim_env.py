@@ -245,21 +245,24 @@ def test_a_robot_driven_into_is_in_contact_too():
 
 
 def test_the_opponent_ending_with_the_tracker_gets_the_reward_of_its_outcome():
-    from comatrack.sim.rewards import OPPONENT_REWARD
-
-    def last_step(cap):
-        env = DuelEnv(suite="duel-static", sensors="none", metric_source="analytic", max_steps=cap)
-        env.reset(options={"episode_index": 0})
-        for _ in range(3):
-            _, rewards, _, _, infos = env.step({"tracker": np.zeros(3), "opponent": np.zeros(3)})
-        env.close()
-        return rewards["opponent"], infos["opponent"].get("outcome")
-
-    (ended, outcome), (going_on, _) = last_step(3), last_step(4)
-    assert outcome is not None and outcome["end_reason"] is None or outcome["success"] in (True, False)
-    terminal = (OPPONENT_REWARD.success_reward * outcome["success"] - OPPONENT_REWARD.lost_penalty * outcome["lost"]
-                - OPPONENT_REWARD.collision_penalty * outcome["collision"])
-    assert terminal != 0.0 and ended - going_on == pytest.approx(terminal)
+    """The tracker spins on the spot and loses the target while the opponent stands still and has not
+    ended: the tracker's ending ends the episode for both, and the opponent's last reward is computed with
+    the outcome its info reports (before, with none: no terminal term whatever that outcome said)."""
+    env = DuelEnv(suite="duel-static", sensors="none", metric_source="analytic")
+    env.reset(options={"episode_index": 0})
+    given = []
+    rewards = env._rewards["opponent"]
+    step = rewards.step
+    rewards.step = lambda record, outcome, gap=None: (given.append(outcome), step(record, outcome, gap))[1]
+    for _ in range(80):
+        _, _, terminated, truncated, infos = env.step({"tracker": np.array([0.0, 0.0, 1.0]), "opponent": np.zeros(3)})
+        if terminated["tracker"] or truncated["tracker"]:
+            break
+    env.close()
+    assert infos["tracker"]["outcome"]["end_reason"] == "lost"
+    assert infos["opponent"]["outcome"]["end_reason"] == "max_steps"  # not ended of itself: judged as at the cap
+    assert all(outcome is None for outcome in given[:-1])
+    assert given[-1] is not None and given[-1].to_dict() == infos["opponent"]["outcome"]
 
 
 def test_a_bad_start_or_step_cap_is_refused_and_a_failed_reset_leaves_nothing_to_step(stt_episode):

@@ -37,6 +37,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from comatrack.registry import is_integer
+
 from comatrack.contract import N_WAYPOINTS, SPLITS, SUITES, ProposerInput
 from comatrack.geometry import world_to_body
 from comatrack.planning.condition import ConditionConfig, condition_dim, encode_condition
@@ -187,18 +189,19 @@ def collect(args: CollectArgs) -> dict[str, Any]:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"out={str(out)!r} is a file, not a folder")
+    condition = ConditionConfig()
+    policy, recorder = _collection_policy(args)
+    jobs = [(suite, k, episode) for suite in suites
+            for k, episode in enumerate(_episodes(suite, args.split, args.episodes, args.seed))]
     out.mkdir(parents=True, exist_ok=True)
-    # an earlier collection's manifest and shards go before any new shard is written: a run cut short must
-    # leave a folder that does not load, never new shards under the old manifest
+    # once the run is set up (a bad argument has stopped it by now), an earlier collection's manifest and
+    # shards go before any new shard is written: a run cut short must leave a folder that does not load,
+    # never new shards under the old manifest
     (out / MANIFEST).unlink(missing_ok=True)
     for old in out.glob("shard_*.npz"):
         old.unlink()
-    condition = ConditionConfig()
-    policy, recorder = _collection_policy(args)
     writer = _ShardWriter(out, args.shard_size)
     counts = {"steps": 0, "skipped": 0, "off_target": 0, "policy_steps": 0}
-    jobs = [(suite, k, episode) for suite in suites
-            for k, episode in enumerate(_episodes(suite, args.split, args.episodes, args.seed))]
     progress = None
     if not args.quiet:
         from tqdm import tqdm
@@ -290,6 +293,10 @@ def load_dataset(folder: str | Path) -> tuple[np.ndarray, np.ndarray, dict[str, 
     missing = [key for key in ("shards", "condition_dim", "horizon") if key not in manifest]
     if missing:
         raise ValueError(f"{path} lacks {', '.join(missing)}")
+    shards = manifest["shards"]
+    if not isinstance(shards, list) or not all(isinstance(e, dict) and isinstance(e.get("name"), str)
+                                               and is_integer(e.get("samples")) for e in shards):
+        raise ValueError(f"{path}: shards must be a list of {{name, samples}} entries, got {shards!r}"[:300])
     conditions, waypoints = [], []
     for shard in manifest["shards"]:
         shard_path = folder / shard["name"]

@@ -362,7 +362,9 @@ def train(args: GRPOArgs) -> dict[str, Any]:
     start, rows = 0, []
     if args.resume and state_path(out).exists():
         state = load_state(state_path(out))
-        runs.require_same_arguments(state_path(out), state["args"], run_args)
+        compared = run_args if "init_sha256" in state["args"] else {k: v for k, v in run_args.items()
+                                                                     if k != "init_sha256"}  # an older state
+        runs.require_same_arguments(state_path(out), state["args"], compared)
         try:
             model.load_state_dict(state["model"])
             optimiser.load_state_dict(state["optimizer"])

@@ -157,7 +157,14 @@ class TrainArgs:
             raise ValueError(f"--init {self.init!r} does not exist")
         if self.detector_epochs and not self.freeze_backbone:
             return
-        config = torch.load(self.init, map_location="cpu", weights_only=True).get("config", {})
+        try:
+            state = torch.load(self.init, map_location="cpu", weights_only=True)
+        except Exception as error:  # torch's own message for a foreign file suggests unsafe loading
+            raise ValueError(f"--init {self.init!r} cannot be read as a perception checkpoint "
+                             f"({type(error).__name__})") from None
+        if not isinstance(state, dict) or not isinstance(state.get("config", {}), dict):
+            raise ValueError(f"--init {self.init!r} is not a perception checkpoint")
+        config = state.get("config", {})
         given = {"width": self.width, "stride": self.stride, "coarsest": self.coarsest}
         stored = {"width": int(config.get("width", 24)), "stride": int(config.get("stride", 4)),
                   "coarsest": int(config.get("coarsest", 8))}  # before those options: the first checkpoints'
