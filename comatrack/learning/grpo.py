@@ -50,7 +50,6 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import math
 import sys
 import time
 from dataclasses import dataclass, fields
@@ -65,6 +64,7 @@ from comatrack.learning import runs
 from comatrack.learning.runs import log_path, state_path
 from comatrack.planning.flow_proposer import DEFAULT_CHECKPOINT, FlowProposer, StochasticProposal
 from comatrack.policy import TrackingPolicy
+from comatrack.registry import is_finite_number
 
 STATE_FORMAT = "comatrack.flow_grpo_state/1"
 RESUME_KEYS = ("init", "suite", "split", "policy", "episodes", "group", "segment", "segment_discount",
@@ -143,7 +143,7 @@ class GRPOArgs:
         if self.group < 2:
             raise ValueError(f"group={self.group} must be at least 2 (advantages are relative to the group)")
         for name in ("segment_discount", "noise_std", "clip", "kl", "lr", "grad_clip"):
-            if not math.isfinite(float(getattr(self, name))):
+            if not is_finite_number(getattr(self, name)):
                 raise ValueError(f"{name}={getattr(self, name)!r} must be a finite number")
         checks = {"segment_discount": 0.0 <= self.segment_discount <= 1.0, "max_steps": self.max_steps >= 0,
                   "noise_std": self.noise_std > 0, "clip": 0.0 < self.clip < 1.0, "kl": self.kl >= 0,
