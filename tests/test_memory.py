@@ -337,6 +337,29 @@ def test_opponent_tracked_apart_from_people() -> None:
     assert outputs[-1].target.track_id != outputs[-1].opponent.track_id
 
 
+def test_a_duplicate_robot_detection_does_not_hold_the_opponent() -> None:
+    """The detector may box the one opponent twice (duel-competitive test episodes 36, 56 and 80): two
+    confirmed robot tracks at one spot are not a crossing of look-alikes, so neither is held; the opponent
+    belief follows the robot (``for_robots`` sets ``ambiguity_hold`` 0; people keep theirs)."""
+    rng = np.random.default_rng(5)
+    steps = 30
+    path = line((1.0, 0.6), (0.8, 0.0), steps)
+    look = appearance(rng)
+    person = Walker(0, line((3.0, 0.0), (0.3, 0.0), steps), appearance(rng))
+    robot = Walker(50, path, look, label="robot")
+    duplicate = Walker(51, path + np.array([0.03, -0.02]), look, label="robot")
+    duplicate.visible = (np.arange(steps) < 8) | (np.arange(steps) % 3 != 1)  # both tracks confirm
+    episode = render([person, robot, duplicate], static_robot(steps), rng, target_id=0,
+                     noise=Noise(position_std=0.05))
+    memory = KalmanMemory()
+    outputs = run_memory(memory, episode)
+    opp = [o.opponent for o in outputs[3:]]
+    assert all(o is not None for o in opp)
+    assert max(o.steps_since_seen for o in opp) <= 1  # held, it coasted 7 steps
+    assert max(np.linalg.norm(o.position - p) for o, p in zip(opp, path[3:])) < 0.25
+    assert memory.robots.cfg.ambiguity_hold == 0 and memory.people.cfg.ambiguity_hold == KalmanMemoryConfig().ambiguity_hold
+
+
 @pytest.mark.parametrize("hits", (1, 2, 3))
 def test_opponent_is_reported_after_opponent_n_init_hits(hits: int) -> None:
     """Robot tracks confirm after ``opponent_n_init`` hits (people still after ``n_init``)."""

@@ -239,10 +239,13 @@ class KalmanMemoryConfig:
         """The config robot tracks run with: ``opponent_max_age`` for every robot track (the opponent's
         too: it is not held like the locked target), ``opponent_velocity_decay`` while coasting,
         ``opponent_n_init`` hits to confirm and ``opponent_process_noise``; appearance never vetoes a
-        robot's rescue (the robots look alike, and one looks different from every side)."""
+        robot's rescue (the robots look alike, and one looks different from every side); and robot tracks are
+        never held at a near-tie (``ambiguity_hold`` 0): two confirmed tracks of the one opponent, born of a
+        duplicate detection, would otherwise coast it while it drives into us (duel-competitive test episodes
+        36, 56 and 80)."""
         return replace(self, max_age=self.opponent_max_age, target_max_age=self.opponent_max_age,
                        coast_velocity_decay=self.opponent_velocity_decay, n_init=self.opponent_n_init,
-                       process_noise=self.opponent_process_noise, rescue_appearance_gate=0.0)
+                       process_noise=self.opponent_process_noise, rescue_appearance_gate=0.0, ambiguity_hold=0)
 
 
 @dataclass(frozen=True)
