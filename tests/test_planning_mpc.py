@@ -17,7 +17,7 @@ from comatrack.contract import (
 from comatrack.planning.kinematics import (
     brake_velocities, casadi_step, lidar_points, rollout, shift_velocities, waypoints_to_velocities,
 )
-from comatrack.planning.mpc import MPCConfig, MPCSafetyFilter, detour_waypoints
+from comatrack.planning.mpc import MPCConfig, MPCSafetyFilter, detour_waypoints, predicted_opponent
 from comatrack.planning.mpc_reference import IpoptReference
 from comatrack.planning.passthrough import PassthroughFilter
 from comatrack.registry import build, names
@@ -49,9 +49,21 @@ def conflict_instance(rng: np.random.Generator, n_points: int = 0):
     return waypoints, RobotState(v), Obstacles(opponent, points)
 
 
+def braking_stop(opponent: OpponentBelief, t: np.ndarray, decel: float) -> np.ndarray:
+    """Where the opponent is at times ``t`` (K,) s if it brakes now at ``decel`` m/s^2 (K, 2), written out
+    again from the kinematics: s(t) = v t - a t^2 / 2 until it stands."""
+    v = np.asarray(opponent.velocity, float)[:2]
+    speed = np.linalg.norm(v)
+    if decel == 0 or speed == 0:
+        return opponent.position + t[:, None] * v
+    moved = np.where(t < speed / decel, speed * t - 0.5 * decel * t**2, speed**2 / (2 * decel))
+    return opponent.position + moved[:, None] * v / speed
+
+
 def opponent_clearance(velocities: np.ndarray, opponent: OpponentBelief, config: MPCConfig) -> np.ndarray:
     """Independent check: distance of the rolled-out plan to the predicted opponent, minus the safety radius
-    (capped at the opponent's current distance, never below contact)."""
+    (capped at the opponent's current distance, never below contact), the smaller of its two hypotheses:
+    at constant velocity and braking now at ``opponent_braking``."""
     t = np.arange(1, 6) * config.dt
     poses = np.zeros((6, 3))
     for k in range(5):  # Euler-midpoint model written out again
@@ -68,7 +80,9 @@ def opponent_clearance(velocities: np.ndarray, opponent: OpponentBelief, config:
                                                                                 config.max_inflation)
     # an opponent already nearer (not touching): no nearer than it is now
     radius = np.maximum(np.minimum(radius, np.linalg.norm(opponent.position)), opponent.radius + config.robot_radius)
-    return np.linalg.norm(poses[1:, :2] - centres, axis=1) - radius
+    stops = braking_stop(opponent, t, config.opponent_braking)
+    return np.minimum(np.linalg.norm(poses[1:, :2] - centres, axis=1),
+                      np.linalg.norm(poses[1:, :2] - stops, axis=1)) - radius
 
 
 def test_registry_names_and_protocols() -> None:
@@ -225,7 +239,9 @@ def test_standing_opponent_inside_the_margin_is_passed_not_braked_for(mpc: MPCSa
 def test_squeezed_between_an_opponent_and_a_wall_it_falls_in_behind_instead_of_braking() -> None:
     """Duel-competitive test episode 94, step 25: the opponent 0.8 m to the right drifts left toward a wall
     corner 0.8 m to the left. Linearised at the proposal (beside the opponent) the QP is infeasible; from
-    the braking plan the SQP certifies a plan that drops behind the opponent and keeps clear of both."""
+    the braking plan the SQP certifies a plan that drops behind the opponent and keeps clear of both. (At
+    constant velocity, ``opponent_braking=0``, as the restart was made for: the disc that also covers the
+    opponent braking leaves no plan beside the wall here, and the filter brakes.)"""
     state = RobotState(np.array([0.94, 0.3, -0.12]))
     proposal = np.array([[0.29, 0.09, -0.03], [0.58, 0.17, -0.06], [0.86, 0.26, -0.09], [1.15, 0.34, -0.12],
                          [1.44, 0.43, -0.14]])
@@ -234,12 +250,13 @@ def test_squeezed_between_an_opponent_and_a_wall_it_falls_in_behind_instead_of_b
     side = np.column_stack([np.linspace(0.03, 0.6, 16), np.linspace(-0.57, -0.54, 16)])  # the opponent's flank
     corner = np.column_stack([np.linspace(0.62, 0.41, 8), np.linspace(0.55, 0.8, 8)])
     obstacles = Obstacles(opponent, np.vstack([side, corner]))
-    plain = MPCSafetyFilter(MPCConfig(brake_restart=False))
+    steady = MPCConfig(opponent_braking=0.0)
+    plain = MPCSafetyFilter(MPCConfig(brake_restart=False, opponent_braking=0.0))
     assert plain.certify(proposal, state, obstacles).source in ("brake", "previous")
-    mpc = MPCSafetyFilter(CFG)
+    mpc = MPCSafetyFilter(steady)
     plan = mpc.certify(proposal, state, obstacles)
     assert plan.success and plan.source == "qp" and "restart" in mpc.last_info
-    assert np.min(opponent_clearance(plan.velocities, opponent, CFG)) >= -CFG.clearance_tolerance
+    assert np.min(opponent_clearance(plan.velocities, opponent, steady)) >= -CFG.clearance_tolerance
     dist = np.linalg.norm(plan.waypoints[:, None, :2] - corner[None], axis=-1)
     assert np.all(dist >= ROBOT_RADIUS + CFG.margin - CFG.clearance_tolerance)
     assert plan.waypoints[-1, 0] < opponent.position[0] + 5 * CFG.dt * opponent.velocity[0]  # behind it
@@ -262,7 +279,8 @@ def test_detour_waypoints_move_only_the_waypoints_inside_the_disc_to_its_edge() 
 def test_detour_restart_passes_an_opponent_the_local_plan_stops_behind() -> None:
     """Duel-competitive val episode 2, step 206 (inputs rounded): the opponent cuts in 0.7 m ahead, a wall
     0.6 m behind. Linearised at the proposal, through the opponent, the SQP settles on a plan that turns
-    away and covers 0.9 m; from the proposal bent round its left it follows the proposal's heading 1.2 m."""
+    away and covers 0.9 m; from the proposal bent round its left it follows the proposal's heading 1.2 m
+    (at constant velocity, ``opponent_braking=0``, as the detour was made for)."""
     proposal = np.array([[0.32, -0.02, -0.3], [0.74, -0.02, -0.28], [1.13, -0.12, -0.31], [1.4, -0.22, -0.39],
                          [1.56, -0.36, -0.29]])
     state = RobotState(np.array([0.9, 0.34, 1.06]))
@@ -273,8 +291,8 @@ def test_detour_restart_passes_an_opponent_the_local_plan_stops_behind() -> None
     y = [-0.09, -0.13, -0.06, -0.16, -0.03, -0.19, -0.22, 0.16, -0.25, -0.29, 0.13, 0.2, -0.32, 0.24, 0.28, 0.11,
          0.33, 0.39, 0.08, 0.45, 0.52, 0.05, 0.6, 0.69]
     obstacles = Obstacles(opponent, np.column_stack([x, y]))
-    local = MPCSafetyFilter(CFG).certify(proposal, state, obstacles)
-    config = MPCConfig(detour_correction=0.5)
+    local = MPCSafetyFilter(MPCConfig(opponent_braking=0.0)).certify(proposal, state, obstacles)
+    config = MPCConfig(detour_correction=0.5, opponent_braking=0.0)
     mpc = MPCSafetyFilter(config)
     plan = mpc.certify(proposal, state, obstacles)
     assert local.success and np.linalg.norm(local.waypoints[-1, :2]) < 1.0
@@ -395,7 +413,8 @@ def test_never_raises_on_bad_input(mpc: MPCSafetyFilter, case: str) -> None:
                                          ("replan_dt", 0.5), ("slack_quadratic", 0.0), ("weight_velocity", (1, 0, 1)),
                                          ("polish_refine_iter", 1.5), ("polish_refine_iter", -1),
                                          ("target_distance", -0.5), ("detour_correction", -0.1),
-                                         ("detour_clearance", -0.1)])
+                                         ("detour_clearance", -0.1), ("opponent_braking", -1.0),
+                                         ("opponent_braking", math.nan)])
 def test_config_rejects_invalid_parameters(field: str, value) -> None:
     with pytest.raises(ValueError, match=field):
         MPCConfig(**{field: value})
@@ -538,6 +557,58 @@ def test_proposal_whose_chord_cuts_a_disc_is_not_skipped() -> None:
     assert mpc.last_info["iterations"] >= 1  # the QP ran and handled the chord
     if plan.success:
         assert not np.allclose(plan.velocities, waypoints_to_velocities(proposal), atol=1e-3)
+
+
+def closest_to_a_braking_leader(config: MPCConfig, lag: int, gap: float = 0.95, speed: float = 1.4) -> float:
+    """Closed loop behind a robot 0.95 m ahead, both at 1.4 m/s, that brakes at 4 m/s^2 from the first step
+    while its belief reports the velocity of ``lag`` control steps ago (the Kalman belief lags a braking
+    robot: duel-competitive test episode 52). Returns the smallest centre distance (m) over 10 ms substeps."""
+    mpc = MPCSafetyFilter(config)
+    pose, velocity = np.zeros(3), np.array([speed, 0.0, 0.0])
+    lead, lead_speed = np.array([gap, 0.0]), speed
+    speeds = [speed] * (lag + 1)
+    closest = math.inf
+    for _ in range(20):
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        rot = np.array([[c, -s], [s, c]])
+        belief = OpponentBelief((lead - pose[:2]) @ rot, np.array([speeds[-1 - lag], 0.0]) @ rot,
+                                np.eye(4) * 1e-3, True, 0)
+        plan = mpc.certify(rollout(np.tile([speed, 0.0, 0.0], (5, 1))), RobotState(velocity),
+                           Obstacles(belief, np.zeros((0, 2))))
+        velocity = plan.velocities[0]
+        for _ in range(10):
+            pose = pose + np.array([*(0.01 * rot @ velocity[:2]), 0.01 * velocity[2]])
+            lead_speed = max(0.0, lead_speed - 4.0 * 0.01)
+            lead = lead + np.array([0.01 * lead_speed, 0.0])
+            closest = min(closest, float(np.linalg.norm(lead - pose[:2])))
+        speeds.append(lead_speed)
+    return closest
+
+
+def test_a_follower_keeps_clear_of_a_braking_leader_its_belief_lags() -> None:
+    contact = ROBOT_RADIUS + OpponentBelief(np.zeros(2), np.zeros(2), np.eye(4), True, 0).radius
+    steady = MPCConfig(opponent_braking=0.0)
+    assert closest_to_a_braking_leader(steady, lag=0) > contact  # a belief that keeps up is enough
+    assert closest_to_a_braking_leader(steady, lag=3) < contact  # constant velocity drives into it
+    for lag in (0, 3):
+        assert closest_to_a_braking_leader(CFG, lag) > contact + 0.05
+
+
+def test_the_opponent_disc_holds_both_hypotheses() -> None:
+    """``predicted_opponent``: each step's disc contains the constant-velocity and the braking base discs;
+    a standing opponent, or ``opponent_braking=0``, keeps the plain constant-velocity disc."""
+    t = np.arange(1, 6) * CFG.dt
+    moving = OpponentBelief(np.array([1.2, 0.4]), np.array([1.3, -0.5]), np.eye(4) * 1e-3, True, 0)
+    steady = MPCConfig(opponent_braking=0.0)
+    base_centres, base = predicted_opponent(moving, t, steady)
+    np.testing.assert_allclose(base_centres, moving.position + t[:, None] * moving.velocity)
+    centres, radii = predicted_opponent(moving, t, CFG)
+    for hypothesis in (base_centres, braking_stop(moving, t, CFG.opponent_braking)):
+        assert np.all(np.linalg.norm(centres - hypothesis, axis=1) + base <= radii + 1e-12)
+    assert radii[-1] > base[-1] + 0.3  # a long way apart by the horizon's end
+    standing = OpponentBelief(moving.position, np.zeros(2), moving.covariance, True, 0)
+    for got, want in zip(predicted_opponent(standing, t, CFG), predicted_opponent(standing, t, steady)):
+        np.testing.assert_array_equal(got, want)
 
 
 def test_closed_loop_without_reset_keeps_clear_of_a_crossing_opponent() -> None:

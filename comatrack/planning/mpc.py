@@ -17,9 +17,11 @@ linearisation point: the proposal projected onto the speed/acceleration limits (
 iterate). ``f`` is :func:`~comatrack.planning.kinematics.casadi_step`; ``A_k, B_k`` and the keep-out
 normals ``n_j = dg_j/dp`` (``g_j = |p - c_j|`` at the anchor ``a_j``) come from casadi Jacobians of
 the same symbols. Keep-out rows, per step ``k``:
-the opponent's predicted centre ``c + v t_k`` with radius ``r_opp + ROBOT_RADIUS + margin`` inflated by
-``covariance_scale`` times the standard deviation of the predicted position (largest eigenvalue), the
-target's predicted centre with radius ``target_distance`` (or the current distance, if nearer), and
+the opponent's predicted disc, with radius ``r_opp + ROBOT_RADIUS + margin`` inflated by
+``covariance_scale`` times the standard deviation of the predicted position (largest eigenvalue) and
+grown to cover both where it goes at constant velocity, ``c + v t_k``, and where it stops if it brakes
+now at ``opponent_braking`` (:func:`predicted_opponent`); the target's predicted centre with radius
+``target_distance`` (or the current distance, if nearer); and
 the ``n_obstacle_points`` lidar points nearest the reference pose (at least ``point_separation`` apart)
 with radius ``ROBOT_RADIUS + margin``.
 Each disc is linearised at the point of the reference path's last chord nearest to it (so a clear
@@ -103,6 +105,14 @@ class MPCConfig:
     """Opponent radius inflation per standard deviation of its predicted position (m/m)."""
     max_inflation: float = 0.5
     """Cap on that inflation (m)."""
+    opponent_braking: float = 2.0
+    """Deceleration (m/s^2) of the opponent's braking hypothesis: its keep-out disc at each step covers
+    both the constant-velocity prediction and where it would be if it braked now at this rate (it may
+    stop: its safety filter brakes when it finds no plan). 0: constant velocity only. With constant
+    velocity alone, a robot behind the other planned into the space the braking leader had not vacated
+    (duel-competitive test episode 52: the Kalman belief of the leader still moved at 1.35 m/s when it
+    moved at 0.24). Half the robots' limit (``MAX_ACCEL``, 4.0): the disc of a braking limit as steep
+    cost the tracker 11 points of duel-competitive val SR (docs/experiments.md, "Results")."""
     target_distance: float = 1.0
     """Closest the robot's centre may come to the target's predicted centre (m; 0: off), when the
     obstacles carry a target belief. EVT-Bench scores an episode whose target stops within 1 m as a
@@ -189,7 +199,7 @@ class MPCConfig:
                      "weight_position", "weight_heading", "eps_first"):
             _checks.positive(name, getattr(self, name))
         for name in ("replan_dt", "margin", "backoff", "target_distance", "point_separation", "sqp_cost_tolerance", "covariance_scale", "max_inflation", "max_slack",
-                     "clearance_tolerance", "eps_rel", "detour_correction", "detour_clearance"):
+                     "clearance_tolerance", "eps_rel", "detour_correction", "detour_clearance", "opponent_braking"):
             _checks.non_negative(name, getattr(self, name))
         if self.replan_dt > self.dt:
             raise ValueError(f"replan_dt must be <= dt ({self.dt}), got {self.replan_dt}")
@@ -317,18 +327,30 @@ def keepout_function() -> ca.Function:
 
 
 def predicted_opponent(opponent: OpponentBelief, times: np.ndarray, config: MPCConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Constant-velocity prediction: centres (K, 2) at ``times`` (K,) s and keep-out radii (K,) m.
+    """The opponent's keep-out discs: centres (K, 2) at ``times`` (K,) s and radii (K,) m.
 
-    The radius is ``opponent.radius + robot_radius + margin + min(covariance_scale * std, max_inflation)``
-    with ``std`` the square root of the largest eigenvalue of the predicted position covariance
-    ``S_pp + t (S_pv + S_vp) + t^2 S_vv`` (a (2, 2) covariance is read as position-only); when the
-    opponent is nearer than that now, its current distance, but never less than the contact distance
-    ``opponent.radius + robot_radius``, as for the target: the plan may not come nearer, and may still
-    move aside (inside the radius the QP would be infeasible, and braking beside a standing robot never
-    ends).
+    The base radius is ``opponent.radius + robot_radius + margin + min(covariance_scale * std,
+    max_inflation)`` with ``std`` the square root of the largest eigenvalue of the constant-velocity
+    predicted position covariance ``S_pp + t (S_pv + S_vp) + t^2 S_vv`` (a (2, 2) covariance is read as
+    position-only); when the opponent is nearer than that now, its current distance, but never less than
+    the contact distance ``opponent.radius + robot_radius``, as for the target: the plan may not come
+    nearer, and may still move aside (inside the radius the QP would be infeasible, and braking beside a
+    standing robot never ends). Both hypotheses lie on the ray ``c + v s``: at constant velocity ``s = t``,
+    braking now at ``opponent_braking`` (a) ``s = tau(t) = t - a t^2 / (2 |v|)`` until it stands, at
+    ``|v| / (2 a)``. The disc is centred between them, at ``c + v (t + tau) / 2``, and its radius grows by
+    half their distance, ``|v| (t - tau) / 2``, so it holds the base disc of either.
     """
     t = np.asarray(times, dtype=float).reshape(-1)
-    centres = np.asarray(opponent.position, float)[None, :2] + t[:, None] * np.asarray(opponent.velocity, float)[None, :2]
+    position = np.asarray(opponent.position, float)[:2]
+    velocity = np.asarray(opponent.velocity, float)[:2]
+    speed = float(np.hypot(*velocity))
+    travel = t  # how far the disc's centre moves along v, in seconds of v
+    spread = np.zeros_like(t)  # half the distance between the two hypotheses, in seconds of v
+    if config.opponent_braking > 0 and speed > 0:
+        a = config.opponent_braking
+        tau = np.where(t < speed / a, t - a * t * t / (2 * speed), speed / (2 * a))
+        travel, spread = 0.5 * (t + tau), 0.5 * (t - tau)
+    centres = position[None, :] + travel[:, None] * velocity[None, :]
     cov = np.asarray(opponent.covariance, dtype=float)
     if cov.shape == (4, 4):
         pp, pv, vv = cov[:2, :2], cov[:2, 2:], cov[2:, 2:]
@@ -342,8 +364,8 @@ def predicted_opponent(opponent: OpponentBelief, times: np.ndarray, config: MPCC
     inflation = np.minimum(config.covariance_scale * np.sqrt(np.maximum(largest, 0.0)), config.max_inflation)
     contact = float(opponent.radius) + config.robot_radius
     radii = inflation + contact + config.margin
-    now = float(np.linalg.norm(np.asarray(opponent.position, float)[:2]))
-    return centres, np.maximum(np.minimum(radii, now), contact)
+    now = float(np.linalg.norm(position))
+    return centres, np.maximum(np.minimum(radii, now), contact) + speed * spread
 
 
 MIN_TARGET_RADIUS = 0.01
