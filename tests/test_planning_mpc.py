@@ -240,8 +240,8 @@ def test_squeezed_between_an_opponent_and_a_wall_it_falls_in_behind_instead_of_b
     """Duel-competitive test episode 94, step 25: the opponent 0.8 m to the right drifts left toward a wall
     corner 0.8 m to the left. Linearised at the proposal (beside the opponent) the QP is infeasible; from
     the braking plan the SQP certifies a plan that drops behind the opponent and keeps clear of both. (At
-    constant velocity, ``opponent_braking=0``, as the restart was made for: the disc that also covers the
-    opponent braking leaves no plan beside the wall here, and the filter brakes.)"""
+    constant velocity, ``opponent_braking=0``, as the restart was made for; with the disc that also covers
+    the opponent braking, the restart's certified plan turns aside and gets 0.1 m on.)"""
     state = RobotState(np.array([0.94, 0.3, -0.12]))
     proposal = np.array([[0.29, 0.09, -0.03], [0.58, 0.17, -0.06], [0.86, 0.26, -0.09], [1.15, 0.34, -0.12],
                          [1.44, 0.43, -0.14]])
