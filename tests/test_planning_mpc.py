@@ -261,6 +261,12 @@ def test_squeezed_between_an_opponent_and_a_wall_it_falls_in_behind_instead_of_b
     assert np.all(dist >= ROBOT_RADIUS + CFG.margin - CFG.clearance_tolerance)
     assert plan.waypoints[-1, 0] < opponent.position[0] + 5 * CFG.dt * opponent.velocity[0]  # behind it
     assert plan.waypoints[-1, 0] > 0.2  # but still moving on
+    mpc = MPCSafetyFilter(CFG)  # the default's braking disc: a plan clear of both hypotheses and the corner
+    plan = mpc.certify(proposal, state, obstacles)
+    assert plan.success and plan.source == "qp" and "restart" in mpc.last_info
+    assert np.min(opponent_clearance(plan.velocities, opponent, CFG)) >= -CFG.clearance_tolerance
+    dist = np.linalg.norm(plan.waypoints[:, None, :2] - corner[None], axis=-1)
+    assert np.all(dist >= ROBOT_RADIUS + CFG.margin - CFG.clearance_tolerance)
 
 
 def test_detour_waypoints_move_only_the_waypoints_inside_the_disc_to_its_edge() -> None:

@@ -14,10 +14,11 @@ Data flow of one ``kalman`` update (modules in brackets):
    a look-alike 2 m away), and assigns with ``linear_sum_assignment`` on motion NLL + appearance
    (``association``; a track may stay unmatched rather than be forced onto a poor detection) in a matching
    cascade by steps unseen, with a rescue of thrown floor points for tracks seen a moment ago; a surprising
-   floor point updates with an inflated covariance (``robust_d2``); near-ties between look-alikes are held
-   back until the evidence separates them; coasting tracks may be re-identified by appearance (described
-   instructions only); tracks are born tentative, confirmed after ``n_init`` hits, coast when missed and are
-   deleted after ``max_age`` (the locked target after ``target_max_age``);
+   floor point updates with an inflated covariance (``robust_d2``); near-ties between look-alike people are
+   held back until the evidence separates them (robot tracks never are: there is one opponent); coasting
+   tracks may be re-identified by appearance (described instructions only); tracks are born tentative,
+   confirmed after ``n_init`` hits, coast when missed and are deleted after ``max_age`` (the locked target
+   after ``target_max_age``);
 3. ``TargetSelector`` (``selection``) keeps the target lock and identity confidence; a lost generic lock is
    re-acquired only on a track born after the target was last seen;
 4. beliefs and the window of the last ``window`` target beliefs are expressed in the current robot frame.

@@ -111,8 +111,10 @@ class MPCConfig:
     stop: its safety filter brakes when it finds no plan). 0: constant velocity only. With constant
     velocity alone, a robot behind the other planned into the space the braking leader had not vacated
     (duel-competitive test episode 52: the Kalman belief of the leader still moved at 1.35 m/s when it
-    moved at 0.24). Half the robots' limit (``MAX_ACCEL``, 4.0): the disc of a braking limit as steep
-    cost the tracker 11 points of duel-competitive val SR (docs/experiments.md, "Results")."""
+    moved at 0.24). Half the robots' limit (``MAX_ACCEL``, 4.0): on duel-competitive val, against
+    constant velocity's 79, SR was 68 at 4.0 and 71 at 2.0, with robot contact 5 -> 1 % at either
+    (docs/experiments.md, "Results"). One disc round both hypotheses is conservative beside the opponent
+    (a capsule round the segment between them would be exact)."""
     target_distance: float = 1.0
     """Closest the robot's centre may come to the target's predicted centre (m; 0: off), when the
     obstacles carry a target belief. EVT-Bench scores an episode whose target stops within 1 m as a
@@ -338,7 +340,10 @@ def predicted_opponent(opponent: OpponentBelief, times: np.ndarray, config: MPCC
     standing robot never ends). Both hypotheses lie on the ray ``c + v s``: at constant velocity ``s = t``,
     braking now at ``opponent_braking`` (a) ``s = tau(t) = t - a t^2 / (2 |v|)`` until it stands, at
     ``|v| / (2 a)``. The disc is centred between them, at ``c + v (t + tau) / 2``, and its radius grows by
-    half their distance, ``|v| (t - tau) / 2``, so it holds the base disc of either.
+    half their distance, ``|v| (t - tau) / 2``, so it holds the base disc of either. The growth comes after
+    the clamp to the current distance: beside an opponent that moves, the grown disc can reach the robot's
+    own position, and the plan must then move off. Any velocity the belief reports counts: the Kalman
+    belief of a standing robot moves a little, and its disc grows with it.
     """
     t = np.asarray(times, dtype=float).reshape(-1)
     position = np.asarray(opponent.position, float)[:2]
@@ -348,7 +353,8 @@ def predicted_opponent(opponent: OpponentBelief, times: np.ndarray, config: MPCC
     spread = np.zeros_like(t)  # half the distance between the two hypotheses, in seconds of v
     if config.opponent_braking > 0 and speed > 0:
         a = config.opponent_braking
-        tau = np.where(t < speed / a, t - a * t * t / (2 * speed), speed / (2 * a))
+        with np.errstate(over="ignore"):  # a subnormal speed overflows the branch np.where drops
+            tau = np.where(t < speed / a, t - a * t * t / (2 * speed), speed / (2 * a))
         travel, spread = 0.5 * (t + tau), 0.5 * (t - tau)
     centres = position[None, :] + travel[:, None] * velocity[None, :]
     cov = np.asarray(opponent.covariance, dtype=float)
