@@ -37,13 +37,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from comatrack.registry import is_integer
-
 from comatrack.contract import N_WAYPOINTS, SPLITS, SUITES, ProposerInput
 from comatrack.geometry import world_to_body
 from comatrack.planning.condition import ConditionConfig, condition_dim, encode_condition
 from comatrack.planning.kinematics import hold_waypoints
 from comatrack.policy import TrackingPolicy, load_policy, load_policy_config
+from comatrack.registry import is_integer
 
 MANIFEST = "manifest.json"
 FORMAT = "comatrack.flow_dataset/1"
@@ -298,7 +297,7 @@ def load_dataset(folder: str | Path) -> tuple[np.ndarray, np.ndarray, dict[str, 
                                                and is_integer(e.get("samples")) for e in shards):
         raise ValueError(f"{path}: shards must be a list of {{name, samples}} entries, got {shards!r}"[:300])
     conditions, waypoints = [], []
-    for shard in manifest["shards"]:
+    for shard in shards:
         shard_path = folder / shard["name"]
         if not shard_path.exists():
             raise FileNotFoundError(f"{shard_path} is missing (the manifest lists it)")
