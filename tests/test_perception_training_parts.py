@@ -5,6 +5,7 @@ threshold and architecture (no simulator)."""
 
 from __future__ import annotations
 
+from dataclasses import fields
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -15,7 +16,7 @@ import torch
 from comatrack.contract import SEG_PERSON_BASE
 from comatrack.learning.perception_training import (SHIPPED_CHECKPOINT, TrainArgs, build_detection_set,
                                                     calibrate_threshold, centre_giou_loss, detector_targets,
-                                                    main, paste_clone, token_noise, warm_start)
+                                                    field_docs, main, paste_clone, token_noise, warm_start)
 from comatrack.perception import CNNDetector
 from comatrack.perception.language import tokenize
 from comatrack.perception.networks import STRIDE, UNK, DetectorNet, Vocabulary, fuse_batchnorm
@@ -260,6 +261,17 @@ def test_bad_training_flags_stop_before_any_frame_is_rendered(flags, message, ca
     with pytest.raises(SystemExit) as stop:
         main(flags)
     assert stop.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_every_training_flag_has_its_field_docstring_as_help(capsys) -> None:
+    docs = field_docs(TrainArgs)
+    assert set(docs) == {f.name for f in fields(TrainArgs)}
+    assert docs["every"] == "keep every n-th control step"
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--every EVERY keep every n-th control step (default 4)" in text
+    assert "(default 'runs/perception_cnn.pt')" in text
 
 
 def test_a_training_run_writes_under_runs_unless_told_to_replace_the_shipped_checkpoint() -> None:

@@ -25,6 +25,8 @@ shared, oversubscribed machine ``--threads 1`` is several times faster than 2 (t
 from __future__ import annotations
 
 import argparse
+import ast
+import inspect
 import sys
 import time
 from dataclasses import asdict, dataclass, fields, replace
@@ -55,7 +57,8 @@ class TrainArgs:
     """Arguments of the perception training run."""
 
     out: str = "runs/perception_cnn.pt"
-    """where to write the checkpoint (the shipped one is ``SHIPPED_CHECKPOINT``; name it to replace it)"""
+    """where to write the checkpoint (the shipped one is comatrack/perception/data/perception_cnn.pt; name it
+    to replace it)"""
     episodes: int = 360
     """train-split DT episodes to render"""
     duel_episodes: int = 60
@@ -704,12 +707,23 @@ def train(args: TrainArgs, log=print) -> dict:
     return checkpoint
 
 
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each annotated field of the dataclass ``cls``, by field name, whitespace folded."""
+    body = ast.parse(inspect.getsource(cls)).body[0].body
+    return {field.target.id: " ".join(doc.value.value.split())
+            for field, doc in zip(body, body[1:])
+            if isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name)
+            and isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant) and isinstance(doc.value.value, str)}
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``comatrack train-perception`` entry point: flags mirror :class:`TrainArgs`."""
+    """``comatrack train-perception`` entry point: flags mirror :class:`TrainArgs` (help from its field docs)."""
     parser = argparse.ArgumentParser(prog="comatrack train-perception", description=__doc__.splitlines()[0])
+    docs = field_docs(TrainArgs)
     for f in fields(TrainArgs):
         default = f.default
-        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(default), default=default)
+        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(default), default=default,
+                            help=f"{docs.get(f.name, '')} (default {default!r})".replace("%", "%%").lstrip())
     try:
         args = TrainArgs(**vars(parser.parse_args(argv)))
     except ValueError as error:
