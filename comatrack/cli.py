@@ -122,7 +122,7 @@ def _plugin_option(parser: argparse.ArgumentParser) -> None:
 
 def _episode_source(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--suite", required=True, help=SUITE_HELP)
-    parser.add_argument("--split", default="test", choices=["train", "val", "test"])
+    parser.add_argument("--split", default="test", choices=["train", "val", "test"], help="episode split")
     parser.add_argument("--episodes-file", default=None, help="run the episodes of this JSON file instead")
 
 
@@ -145,8 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--opponent-set", action="append", default=[], metavar="SLOT=NAME",
                        help="--set for the --opponent-policy (which never takes the tracker's --set items)")
     bench.add_argument("--episodes", type=int, default=None, help="run only the first N episodes")
-    bench.add_argument("--workers", type=int, default=1)
-    bench.add_argument("--out", default="runs/bench")
+    bench.add_argument("--workers", type=int, default=1, help="worker processes (the records do not depend on it)")
+    bench.add_argument("--out", default="runs/bench",
+                       help="folder for the records (episodes.jsonl) and summary.json/.md")
     bench.add_argument("--seed", type=int, default=0, help="bootstrap seed of the confidence intervals")
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
     _plugin_option(bench)
@@ -154,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ablate = sub.add_parser("ablate", help="a grid over stages on one suite, as a Markdown table with 95%% CIs")
     ablate.add_argument("--suite", required=True, help=SUITE_HELP)
-    ablate.add_argument("--split", default="test", choices=["train", "val", "test"])
+    ablate.add_argument("--split", default="test", choices=["train", "val", "test"], help="episode split")
     ablate.add_argument("--perception", default="classical,learned",
                         help="comma-separated perception families: oracle, classical, learned")
     for axis, default in (("memory", "kalman,none"), ("proposer", "flow,pursuit"), ("safety", "mpc,none")):
@@ -162,10 +163,10 @@ def build_parser() -> argparse.ArgumentParser:
     ablate.add_argument("--design", default="grid", choices=["grid", "one-at-a-time"],
                         help="every combination, or each family's preset with one stage swapped at a time")
     ablate.add_argument("--episodes", type=int, default=20, help="first N episodes of the split per cell")
-    ablate.add_argument("--workers", type=int, default=1)
-    ablate.add_argument("--out", default="runs/ablate")
+    ablate.add_argument("--workers", type=int, default=1, help="worker processes (the records do not depend on it)")
+    ablate.add_argument("--out", default="runs/ablate", help="folder for one bench run per cell and ablation.md")
     ablate.add_argument("--seed", type=int, default=0, help="bootstrap seed of the confidence intervals")
-    ablate.add_argument("--quiet", action="store_true")
+    ablate.add_argument("--quiet", action="store_true", help="no progress bar")
     _plugin_option(ablate)
     ablate.set_defaults(run=_ablate)
 
@@ -173,18 +174,18 @@ def build_parser() -> argparse.ArgumentParser:
     episodes_sub = episodes.add_subparsers(dest="episodes_command", required=True)
     generate = episodes_sub.add_parser("generate", help="generate a suite's episodes deterministically")
     generate.add_argument("--suite", required=True, help=SUITE_HELP)
-    generate.add_argument("--split", default="test", choices=["train", "val", "test"])
-    generate.add_argument("--seed", type=int, default=0)
-    generate.add_argument("--count", type=int, default=100)
-    generate.add_argument("--out", required=True)
-    generate.add_argument("--quiet", action="store_true")
+    generate.add_argument("--split", default="test", choices=["train", "val", "test"], help="episode split")
+    generate.add_argument("--seed", type=int, default=0, help="generator seed")
+    generate.add_argument("--count", type=int, default=100, help="episodes to generate")
+    generate.add_argument("--out", required=True, help="JSON file to write")
+    generate.add_argument("--quiet", action="store_true", help="no progress bar")
     generate.set_defaults(run=_generate)
 
     video = sub.add_parser("video", help="write an episode's four views and top-down map as a video")
     _episode_source(video)
-    video.add_argument("--episode", type=int, default=0)
-    video.add_argument("--policy", default="expert")
-    video.add_argument("--out", default="episode.mp4")
+    video.add_argument("--episode", type=int, default=0, help="index of the episode in the split or file")
+    video.add_argument("--policy", default="expert", help="as for bench --policy")
+    video.add_argument("--out", default="episode.mp4", help="video file to write")
     video.add_argument("--max-steps", type=int, default=None, help="stop the episode after this many steps")
     _plugin_option(video)
     video.set_defaults(run=_video)
