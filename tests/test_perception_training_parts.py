@@ -274,6 +274,19 @@ def test_every_training_flag_has_its_field_docstring_as_help(capsys) -> None:
     assert "(default 'runs/perception_cnn.pt')" in text
 
 
+def test_training_flags_keep_their_defaults_as_help_without_the_source(monkeypatch, capsys) -> None:
+    import inspect
+
+    def no_source(obj):
+        raise OSError("could not get source code")
+
+    monkeypatch.setattr(inspect, "getsource", no_source)
+    assert field_docs(TrainArgs) == {}
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    assert "--every EVERY (default 4)" in " ".join(capsys.readouterr().out.split())
+
+
 def test_a_training_run_writes_under_runs_unless_told_to_replace_the_shipped_checkpoint() -> None:
     assert Path(TrainArgs().out) == Path("runs/perception_cnn.pt")
     assert SHIPPED_CHECKPOINT.name == "perception_cnn.pt" and SHIPPED_CHECKPOINT.parent.name == "data"

@@ -708,8 +708,12 @@ def train(args: TrainArgs, log=print) -> dict:
 
 
 def field_docs(cls: type) -> dict[str, str]:
-    """The docstring under each annotated field of the dataclass ``cls``, by field name, whitespace folded."""
-    body = ast.parse(inspect.getsource(cls)).body[0].body
+    """The docstring under each annotated field of the dataclass ``cls``, by field name, whitespace folded
+    (empty where the source is not installed, as in a bytecode-only build)."""
+    try:
+        body = ast.parse(inspect.getsource(cls)).body[0].body
+    except (OSError, TypeError):
+        return {}
     return {field.target.id: " ".join(doc.value.value.split())
             for field, doc in zip(body, body[1:])
             if isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name)
