@@ -344,6 +344,22 @@ def test_training_runs_deterministically_with_tiny_budget(tmp_path: Path) -> Non
     assert isinstance(loaded.detect(render(SyntheticScene())), list)
 
 
+@pytest.mark.slow
+def test_two_process_training_rewrites_the_same_bytes(tmp_path: Path) -> None:
+    """workers=2 without a cache renders into a temporary one; the checkpoint must not record its random
+    path, or the same command could never rewrite a shipped checkpoint byte for byte."""
+    from comatrack.learning.perception_training import TrainArgs, train
+
+    args = TrainArgs(out=str(tmp_path / "p.pt"), episodes=1, duel_episodes=0, calib_episodes=1, every=10,
+                     steps=20, detector_epochs=1, embed_steps=3, batch=8, threads=1, workers=2)
+    written = []
+    for _ in range(2):
+        checkpoint = train(args, log=lambda *_: None)
+        written.append((tmp_path / "p.pt").read_bytes())
+    assert checkpoint["args"]["cache"] == ""
+    assert written[0] == written[1]
+
+
 def test_split_bodies_finds_a_look_alike_half_behind_the_target() -> None:
     """AT val episode 3, steps 40-48: a clone (seg id 1001) steps out from behind the target; the CNN
     boxes the two as one, between them, and the lidar gives each its own detection and box."""

@@ -652,7 +652,9 @@ def train(args: TrainArgs, log=print) -> dict:
 
     The detector stage (seeded with ``seed``) and the encoder stage (seeded with ``(seed, 1)``) are
     independent; ``workers=2`` runs the encoder stage in a second process at the same time (needs the
-    frame cache, written first when ``cache`` is empty) with the same result as ``workers=1``."""
+    frame cache, written first to a temporary file when ``cache`` is empty) with the same result as
+    ``workers=1``. On one machine the same arguments write the same bytes to the same ``out``."""
+    asked = args  # what the checkpoint records: not the temporary frame cache of workers=2
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(args.seed)
@@ -698,7 +700,7 @@ def train(args: TrainArgs, log=print) -> dict:
         "detector": detector.state_dict(), **encoders,
         "config": {"dim": args.dim, "vocab_size": len(encoders["vocab"]), "threshold": threshold,
                    "stride": detector.stride, "coarsest": detector.coarsest, "width": args.width},
-        "args": {k: v for k, v in asdict(args).items()},
+        "args": asdict(asked),
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
