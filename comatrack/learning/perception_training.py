@@ -654,7 +654,6 @@ def train(args: TrainArgs, log=print) -> dict:
     independent; ``workers=2`` runs the encoder stage in a second process at the same time (needs the
     frame cache, written first to a temporary file when ``cache`` is empty) with the same result as
     ``workers=1``. On one machine the same arguments write the same bytes to the same ``out``."""
-    asked = args  # what the checkpoint records: not the temporary frame cache of workers=2
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(args.seed)
@@ -667,11 +666,12 @@ def train(args: TrainArgs, log=print) -> dict:
         import tempfile
 
         tmp = tempfile.TemporaryDirectory(prefix="train-perception-")
+        worker_args = args  # the checkpoint records ``args``, never the temporary cache's random path
         if not args.cache:
-            args = replace(args, cache=str(Path(tmp.name) / "frames.pkl"))
-            write_frame_cache(args.cache, cache_key(args, TRAINING_FIELDS), frames)
+            worker_args = replace(args, cache=str(Path(tmp.name) / "frames.pkl"))
+            write_frame_cache(worker_args.cache, cache_key(args, TRAINING_FIELDS), frames)
         worker = multiprocessing.get_context("spawn").Process(
-            target=_encoder_worker, args=(args, str(Path(tmp.name) / "encoders.pt")))
+            target=_encoder_worker, args=(worker_args, str(Path(tmp.name) / "encoders.pt")))
         worker.start()
     images, targets = build_detection_set(frames, args.stride, args.paste, np.random.default_rng([args.seed, 2]))
     crops = None if worker is not None else build_crop_set(frames, args.min_height)
@@ -700,7 +700,7 @@ def train(args: TrainArgs, log=print) -> dict:
         "detector": detector.state_dict(), **encoders,
         "config": {"dim": args.dim, "vocab_size": len(encoders["vocab"]), "threshold": threshold,
                    "stride": detector.stride, "coarsest": detector.coarsest, "width": args.width},
-        "args": asdict(asked),
+        "args": asdict(args),
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
